@@ -1,0 +1,49 @@
+"""What every feature extractor returns, and the interface it implements."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..io.images import LoadedImage
+
+
+@dataclass
+class Features:
+    """Keypoints of one image, in ORIGINAL image pixels.
+
+    keypoints: (N, 2) float32 x, y; scores: (N,) float32 in [0, 1];
+    descriptors: (N, D) float32; image_size: (width, height) of the original image.
+    """
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.descriptors.shape[1])
+
+    def subset(self, index: np.ndarray) -> "Features":
+        return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)
+
+    @staticmethod
+    def empty(image_size: tuple[int, int], dim: int) -> "Features":
+        return Features(
+            np.zeros((0, 2), np.float32), np.zeros((0,), np.float32), np.zeros((0, dim), np.float32), image_size
+        )
+
+
+class Extractor(Protocol):
+    """Turns a loaded image into Features (coordinates in original pixels)."""
+
+    name: str
+    descriptor_dim: int
+
+    def extract(self, image: LoadedImage) -> Features: ...

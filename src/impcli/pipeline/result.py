@@ -1,0 +1,110 @@
+"""The result of matching one image pair, and its JSON form."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+def _list(a: np.ndarray | None) -> Any:
+    return None if a is None else np.asarray(a).tolist()
+
+
+@dataclass
+class MatchResult:
+    """Matches and two-view geometry. Every coordinate is in ORIGINAL image pixels.
+
+    matches: (M, 2) int indices into keypoints0 / keypoints1; scores: (M,) float;
+    inliers: (M,) bool from the final robust estimate (all False when there is none).
+    F, E, R, t: numpy arrays, or None where unknown (E, R, t need intrinsics).
+    iterations: the per-block trace (dicts). flags: warnings a user should see
+    (e.g. "no_pose", "few_keypoints"). timing: seconds per stage.
+    """
+
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    matches: np.ndarray
+    scores: np.ndarray
+    inliers: np.ndarray
+    image_size0: tuple[int, int]
+    image_size1: tuple[int, int]
+    F: np.ndarray | None = None
+    E: np.ndarray | None = None
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    iterations: list[dict] = field(default_factory=list)
+    flags: list[str] = field(default_factory=list)
+    timing: dict[str, float] = field(default_factory=dict)
+    config: dict[str, Any] = field(default_factory=dict)
+    paths: tuple[str | None, str | None] = (None, None)
+
+    @property
+    def num_matches(self) -> int:
+        return int(len(self.matches))
+
+    @property
+    def num_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+    @property
+    def blocks_run(self) -> int:
+        return len(self.iterations)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dictionary (numpy arrays become lists, unknowns None)."""
+        from .. import __version__
+
+        return {
+            "version": __version__,
+            "images": [
+                {"path": self.paths[0], "width": self.image_size0[0], "height": self.image_size0[1]},
+                {"path": self.paths[1], "width": self.image_size1[0], "height": self.image_size1[1]},
+            ],
+            "keypoints0": _list(self.keypoints0),
+            "keypoints1": _list(self.keypoints1),
+            "matches": _list(self.matches),
+            "scores": _list(self.scores),
+            "inliers": _list(self.inliers),
+            "num_matches": self.num_matches,
+            "num_inliers": self.num_inliers,
+            "F": _list(self.F),
+            "E": _list(self.E),
+            "R": _list(self.R),
+            "t": _list(self.t),
+            "iterations": self.iterations,
+            "flags": list(self.flags),
+            "timing": dict(self.timing),
+            "config": dict(self.config),
+        }
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "MatchResult":
+        """Inverse of to_dict (used by `imp viz` and tests)."""
+
+        def arr(x, dtype, shape):
+            return np.zeros(shape, dtype) if x is None or len(x) == 0 else np.asarray(x, dtype).reshape(shape)
+
+        def opt(x):
+            return None if x is None else np.asarray(x, np.float64)
+
+        im0, im1 = d["images"]
+        return MatchResult(
+            keypoints0=arr(d["keypoints0"], np.float32, (-1, 2)),
+            keypoints1=arr(d["keypoints1"], np.float32, (-1, 2)),
+            matches=arr(d["matches"], np.int64, (-1, 2)),
+            scores=arr(d["scores"], np.float32, (-1,)),
+            inliers=arr(d["inliers"], bool, (-1,)),
+            image_size0=(int(im0["width"]), int(im0["height"])),
+            image_size1=(int(im1["width"]), int(im1["height"])),
+            F=opt(d.get("F")),
+            E=opt(d.get("E")),
+            R=opt(d.get("R")),
+            t=opt(d.get("t")),
+            iterations=list(d.get("iterations", [])),
+            flags=list(d.get("flags", [])),
+            timing=dict(d.get("timing", {})),
+            config=dict(d.get("config", {})),
+            paths=(im0.get("path"), im1.get("path")),
+        )
