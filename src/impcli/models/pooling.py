@@ -1,0 +1,51 @@
+"""EIMP's adaptive pooling: which keypoints go on to the next block.
+
+Pure functions on one pair (batch size 1). They return indices into the CURRENT keypoint
+set; the caller composes them with its map to the original keypoints.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .imp import BlockAttention
+from .sinkhorn import matchability
+
+
+def received_attention(prob: torch.Tensor) -> torch.Tensor:
+    """Attention each key receives, averaged over heads and queries, normalised to sum 1.
+
+    prob: (1, H, N_queries, N_keys) -> (N_keys,).
+    """
+    score = prob[0].mean(dim=(0, 1))
+    return score / score.sum().clamp_min(1e-12)
+
+
+def _keep(candidates: torch.Tensor, self_score: torch.Tensor, cross_score: torch.Tensor, min_keypoints: int) -> torch.Tensor:
+    n = candidates.numel()
+    if n <= min_keypoints or not bool(candidates.any()):
+        return torch.arange(n, device=candidates.device)
+    keep = candidates.clone()
+    keep |= self_score >= self_score[candidates].median()
+    keep |= cross_score >= cross_score[candidates].median()
+    return torch.nonzero(keep).squeeze(1)
+
+
+def adaptive_pooling(
+    log_assignment: torch.Tensor, attention: BlockAttention, threshold: float, min_keypoints: int = 256
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the keypoints to keep in image 0 and image 1.
+
+    Candidates have matchability (1 - dustbin probability) >= threshold, where the caller sets
+    threshold = theta_m * r with r the inlier ratio of the current pose: an uncertain pose lowers
+    the bar and keeps more. Kept as well: keypoints whose self or cross attention score is at
+    least the median score of the candidates. Sets of min_keypoints or fewer, or without any
+    candidate, are kept whole.
+    """
+    match0, match1 = matchability(log_assignment)
+    self0, self1 = received_attention(attention.self0), received_attention(attention.self1)
+    # Cross attention received by image-0 keypoints comes from image-1 queries, and vice versa.
+    cross0, cross1 = received_attention(attention.cross1), received_attention(attention.cross0)
+    keep0 = _keep(match0[0] >= threshold, self0, cross0, min_keypoints)
+    keep1 = _keep(match1[0] >= threshold, self1, cross1, min_keypoints)
+    return keep0, keep1

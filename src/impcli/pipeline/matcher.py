@@ -1,0 +1,168 @@
+"""The Python API: `Matcher(...).match(a, b)`, used by the CLI and every evaluation."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+import torch
+
+from .. import ImpError
+from ..features import get_extractor
+from ..features.base import Features
+from ..io.images import load_image
+from ..models.imp import IMP, load_model
+from ..weights import resolve_weights
+from .geometry import estimate_pose, processing_scale
+from .iterative import run_loop
+from .options import MatcherOptions
+from .result import MatchResult
+
+ImageInput = Union[str, os.PathLike, np.ndarray]
+MATCHER_WEIGHTS_ENV = "IMPCLI_MATCHER_WEIGHTS"
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' picks CUDA when it is there, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ImpError(f"device {name!r} asked for, but CUDA is not available (try --device cpu)")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise ImpError(f"unknown device {name!r}; use cpu, cuda or auto") from None
+
+
+def find_matcher_weights(features: str, explicit: str | os.PathLike | None = None) -> Path:
+    """imp_<features>.pt from an explicit path, $IMPCLI_MATCHER_WEIGHTS, weights/ or the user cache."""
+    try:
+        return resolve_weights(f"imp_{features}.pt", explicit=explicit, env_var=MATCHER_WEIGHTS_ENV)
+    except ImpError as exc:
+        hint = ""
+        if features != "rootsift":
+            hint = (
+                f" No {features} matcher weights are shipped; train them with "
+                f"`imp train --features {features}` (SuperPoint needs your own superpoint_v1.pth)."
+            )
+        raise ImpError(f"{exc}{hint}") from None
+
+
+def _intrinsics(K: Any) -> np.ndarray | None:
+    if K is None:
+        return None
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ImpError("intrinsics must be a finite 3x3 matrix with positive focal lengths")
+    return K
+
+
+class Matcher:
+    """Extracts features and matches two images with IMP or EIMP.
+
+    Holds only what does not change between calls (options, extractor, network weights).
+    """
+
+    def __init__(
+        self,
+        features: str = "rootsift",
+        mode: str = "imp",
+        max_keypoints: int = 2048,
+        resize: int | None = 1024,
+        device: str = "cpu",
+        weights: str | os.PathLike | None = None,
+        threads: int | None = None,
+        feature_weights: str | os.PathLike | None = None,
+        model: IMP | None = None,
+        **options: Any,
+    ):
+        self.options = MatcherOptions(
+            features=features, mode=mode, max_keypoints=max_keypoints, resize=resize, device=device,
+            threads=threads, **options,
+        )
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.device = resolve_device(device)
+        if model is None:
+            self.weights_path: Path | None = find_matcher_weights(features, weights)
+            model = load_model(self.weights_path, self.device)
+        else:
+            self.weights_path = None
+            model = model.to(self.device).eval()
+        self.model = model
+        if model.config.features != features:
+            raise ImpError(
+                f"the matcher weights are for {model.config.features!r} features, not {features!r}"
+            )
+        self.extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(self.device),
+                                       weights=feature_weights)
+        if self.extractor.descriptor_dim != model.config.descriptor_dim:
+            raise ImpError("the matcher weights do not fit the descriptor size of the features")
+
+    # ---------------------------------------------------------------------------------------
+    def extract(self, image: ImageInput) -> Features:
+        """Features of one image (coordinates in original pixels)."""
+        loaded = load_image(image, resize=self.options.resize)
+        return self.extractor.extract(loaded)
+
+    def match(self, image0: ImageInput, image1: ImageInput, K0: Any = None, K1: Any = None) -> MatchResult:
+        """Match two images (paths or numpy arrays); K0 / K1 are optional 3x3 intrinsics."""
+        t0 = time.perf_counter()
+        feats0 = self.extract(image0)
+        feats1 = self.extract(image1)
+        t_extract = time.perf_counter() - t0
+        result = self.match_features(feats0, feats1, K0, K1)
+        result.timing["extract_s"] = t_extract
+        result.timing["total_s"] = t_extract + result.timing["match_s"]
+        result.paths = tuple(str(p) if isinstance(p, (str, os.PathLike)) else None for p in (image0, image1))
+        return result
+
+    def match_features(self, feats0: Features, feats1: Features, K0: Any = None, K1: Any = None) -> MatchResult:
+        """Match precomputed features (as `imp batch` does with its feature cache)."""
+        K0, K1 = _intrinsics(K0), _intrinsics(K1)
+        if (K0 is None) != (K1 is None):
+            raise ImpError("give intrinsics for both images or for neither")
+        start = time.perf_counter()
+        flags: list[str] = []
+        matches = np.zeros((0, 2), np.int64)
+        scores = np.zeros((0,), np.float32)
+        iterations: list[dict] = []
+        if len(feats0) < 2 or len(feats1) < 2:
+            flags.append("few_keypoints")
+        else:
+            outcome = run_loop(self.model, feats0, feats1, self.options, K0, K1)
+            matches, scores, iterations = outcome.matches, outcome.scores, outcome.iterations
+            flags += outcome.flags
+
+        # The final geometry comes from the final matches.
+        scale = max(processing_scale(feats0.image_size, self.options.resize),
+                    processing_scale(feats1.image_size, self.options.resize))
+        x0 = feats0.keypoints[matches[:, 0]] if len(matches) else np.zeros((0, 2), np.float32)
+        x1 = feats1.keypoints[matches[:, 1]] if len(matches) else np.zeros((0, 2), np.float32)
+        final = estimate_pose(x0, x1, feats0.image_size, feats1.image_size, K0, K1,
+                              self.options.ransac_threshold * scale, self.options.ransac_confidence)
+        g = final.geometry
+        if g.F is None:
+            flags.append("no_geometry" if not g.flag else f"no_geometry:{g.flag}")
+        inliers = g.inliers if g.F is not None else np.zeros(len(matches), bool)
+        return MatchResult(
+            keypoints0=feats0.keypoints,
+            keypoints1=feats1.keypoints,
+            matches=matches,
+            scores=scores,
+            inliers=np.asarray(inliers, bool),
+            image_size0=feats0.image_size,
+            image_size1=feats1.image_size,
+            F=g.F,
+            E=g.E if K0 is not None else None,
+            R=g.R if K0 is not None else None,
+            t=g.t if K0 is not None else None,
+            iterations=iterations,
+            flags=sorted(set(flags), key=flags.index),
+            timing={"match_s": time.perf_counter() - start},
+            config={**self.options.to_dict(), "model": self.model.config.to_dict(),
+                    "weights": str(self.weights_path) if self.weights_path else None},
+        )

@@ -1,0 +1,56 @@
+"""Options of the test-time procedure (the network's own settings are in IMPConfig)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from .. import ImpError
+
+MODES = ("imp", "eimp")
+
+
+@dataclass
+class MatcherOptions:
+    """How matching runs. Each paper component can be switched off alone (for ablations)."""
+
+    features: str = "rootsift"
+    mode: str = "imp"  # "imp" or "eimp" (adds adaptive pooling)
+    max_keypoints: int = 2048
+    resize: int | None = 1024
+    device: str = "cpu"
+    threads: int | None = None
+    num_blocks: int | None = None  # T; None = all trained blocks
+    match_threshold: float | None = None  # theta_m; None = the model's
+    early_stop: bool = True
+    pose_threshold_deg: float = 1.5  # theta_P
+    first_pose_block: int = 3  # poses are estimated after this block (1-based) and later
+    pose_guided: bool = True
+    # Sampson gate of pose-guided matching as a fraction of the long image side:
+    # 8 px at 640 px (DESIGN pilot), i.e. 12.8 px at 1024 px (the paper's 12 px).
+    guided_threshold: float = 8.0 / 640.0
+    pooling: bool | None = None  # None = on for eimp, off for imp
+    pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
+    min_pool_keypoints: int = 256
+    # Robust estimator threshold in pixels of the processed (resized) image.
+    ransac_threshold: float = 1.0
+    ransac_confidence: float = 0.9999
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ImpError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        if self.max_keypoints < 1:
+            raise ImpError("max_keypoints must be at least 1")
+        if self.resize is not None and self.resize < 0:
+            raise ImpError("resize must be positive (or 0 for no resizing)")
+        if self.num_blocks is not None and self.num_blocks < 1:
+            raise ImpError("num_blocks must be at least 1")
+        if self.first_pose_block < 1:
+            raise ImpError("first_pose_block must be at least 1")
+
+    @property
+    def use_pooling(self) -> bool:
+        return self.mode == "eimp" if self.pooling is None else self.pooling
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,224 @@
+"""The training loop: resumable, seeded, logged, the same code on CPU and CUDA."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+
+from .. import ImpError
+from ..models.imp import IMP, IMPConfig, save_model
+from ..models.sinkhorn import mutual_matches
+from .losses import LossWeights, total_loss
+from .sampling import collate, sample_keypoints
+
+
+@dataclass
+class TrainConfig:
+    """A training run. Everything needed to reproduce it is here and in the model config."""
+
+    train_dir: str
+    out_dir: str
+    val_dir: str | None = None
+    steps: int = 6000
+    batch_size: int = 4
+    num_keypoints: int = 512
+    lr: float = 3e-4
+    warmup_steps: int = 200
+    decay_start: float = 0.7  # fraction of steps after which the rate decays to lr * final_lr_ratio
+    final_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    checkpoint_every: int = 100
+    val_every: int = 500
+    val_pairs: int = 100
+    loss: LossWeights = field(default_factory=LossWeights)
+    model: IMPConfig = field(default_factory=IMPConfig)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ImpError("CUDA was asked for but is not available; use --device cpu")
+    return torch.device(name)
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    start = int(cfg.decay_start * cfg.steps)
+    if step < start:
+        return cfg.lr
+    progress = min(1.0, (step - start) / max(1, cfg.steps - start))
+    return cfg.lr * (cfg.final_lr_ratio + (1 - cfg.final_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def block_precision_recall(
+    outputs: list[torch.Tensor], batch: dict, threshold: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per block: (correct, predicted, ground-truth) match counts summed over the batch."""
+    correct, predicted, total = (np.zeros(len(outputs)) for _ in range(3))
+    for t, log_p in enumerate(outputs):
+        matches0, _ = mutual_matches(log_p, threshold)
+        for b, gt in enumerate(batch["gt_matches"]):
+            m0 = matches0[b]
+            predicted[t] += int((m0 >= 0).sum())
+            total[t] += len(gt)
+            if len(gt):
+                correct[t] += int((m0[gt[:, 0]] == gt[:, 1]).sum())
+    return correct, predicted, total
+
+
+class Trainer:
+    """Owns the model, optimizer and data; `run` trains until cfg.steps, resuming if it can."""
+
+    def __init__(self, cfg: TrainConfig, train_pairs, val_pairs=None, log: Callable[[str], None] = print):
+        self.cfg = cfg
+        self.device = resolve_device(cfg.device)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.train_pairs = train_pairs
+        self.val_pairs = val_pairs
+        self.log = log
+        self.out = Path(cfg.out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.model = IMP(cfg.model).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.step = 0
+        self.rng = np.random.default_rng(cfg.seed)
+        self._resume()
+
+    # -- checkpoints -------------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def _resume(self) -> None:
+        if not self.checkpoint_path.exists():
+            return
+        blob = torch.load(self.checkpoint_path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(blob["model"])
+        self.optimizer.load_state_dict(blob["optimizer"])
+        self.step = int(blob["step"])
+        self.rng.bit_generator.state = blob["rng"]
+        torch.set_rng_state(blob["torch_rng"])
+        self.log(f"resumed from {self.checkpoint_path} at step {self.step}")
+
+    def save_checkpoint(self) -> None:
+        tmp = self.checkpoint_path.with_suffix(".tmp")
+        torch.save(
+            {
+                "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "step": self.step,
+                "rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "config": _config_dict(self.cfg),
+            },
+            tmp,
+        )
+        tmp.replace(self.checkpoint_path)
+
+    # -- data --------------------------------------------------------------------------------
+    def _batch(self, pairs, rng: np.random.Generator) -> dict:
+        samples = []
+        while len(samples) < self.cfg.batch_size:
+            pair = pairs[int(rng.integers(len(pairs)))]
+            sample = sample_keypoints(pair, self.cfg.num_keypoints, rng)
+            if sample is not None and len(sample["gt_matches"]) >= 8:
+                samples.append(sample)
+        return collate(samples, self.device)
+
+    def _forward(self, batch: dict) -> list[torch.Tensor]:
+        if self.device.type == "cuda":
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                return [o.float() for o in self.model(batch)]
+        return self.model(batch)
+
+    # -- loop --------------------------------------------------------------------------------
+    def train_step(self) -> dict[str, float]:
+        self.model.train()
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(self.cfg, self.step)
+        batch = self._batch(self.train_pairs, self.rng)
+        outputs = self._forward(batch)
+        loss, parts = total_loss(outputs, batch, self.cfg.loss, self.cfg.model.match_threshold)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        if torch.isfinite(grad_norm):
+            self.optimizer.step()
+        self.step += 1
+        return {"loss": float(loss), "grad_norm": float(grad_norm), **parts}
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, list[float]]:
+        """Per-block precision and recall on a fixed set of validation samples."""
+        self.model.eval()
+        rng = np.random.default_rng(12345)  # the same samples every time
+        n = min(self.cfg.val_pairs, len(self.val_pairs))
+        correct = predicted = total = 0
+        for start in range(0, n, self.cfg.batch_size):
+            samples = []
+            for i in range(start, min(n, start + self.cfg.batch_size)):
+                s = sample_keypoints(self.val_pairs[i], self.cfg.num_keypoints, rng)
+                if s is not None:
+                    samples.append(s)
+            if not samples:
+                continue
+            batch = collate(samples, self.device)
+            c, p, t = block_precision_recall(self._forward(batch), batch, self.cfg.model.match_threshold)
+            correct, predicted, total = correct + c, predicted + p, total + t
+        precision = (np.asarray(correct) / np.maximum(predicted, 1)).tolist()
+        recall = (np.asarray(correct) / np.maximum(total, 1)).tolist()
+        return {"precision": precision, "recall": recall}
+
+    def run(self, progress: Iterable | None = None) -> Path:
+        log_file = (self.out / "log.jsonl").open("a")
+        t0, since = time.time(), self.step
+        while self.step < self.cfg.steps:
+            record = self.train_step()
+            if self.step % 10 == 0 or self.step == self.cfg.steps:
+                rate = (time.time() - t0) / max(1, self.step - since)
+                record.update(step=self.step, lr=learning_rate(self.cfg, self.step - 1), sec_per_step=rate)
+                log_file.write(json.dumps(record) + "\n")
+                log_file.flush()
+                self.log(
+                    f"step {self.step}/{self.cfg.steps} loss {record['loss']:.3f} "
+                    f"(assign {record['assignment']:.3f} pose {record['pose']:.3f}) {rate:.2f}s/step"
+                )
+            if self.val_pairs is not None and (self.step % self.cfg.val_every == 0 or self.step == self.cfg.steps):
+                val = self.validate()
+                log_file.write(json.dumps({"step": self.step, "val": val}) + "\n")
+                log_file.flush()
+                self.log(
+                    f"val step {self.step}: precision "
+                    + " ".join(f"{p:.2f}" for p in val["precision"])
+                    + " | recall "
+                    + " ".join(f"{r:.2f}" for r in val["recall"])
+                )
+            if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+                self.save_checkpoint()
+                self.export(self.out / "model.pt")
+        log_file.close()
+        return self.out / "model.pt"
+
+    def export(self, path: Path) -> None:
+        meta = {"train_config": _config_dict(self.cfg), "step": self.step}
+        save_model(self.model, path, meta)
+
+
+def _config_dict(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    d["model"] = cfg.model.to_dict()
+    return d
