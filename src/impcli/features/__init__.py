@@ -1,1 +1,45 @@
-"""features."""
+"""Feature extractors, looked up by name.
+
+A new feature type is one module here with a class implementing `base.Extractor` (including
+its `from_options` classmethod) plus one line in `_REGISTRY`. Modules are imported only when
+asked for, so that choosing RootSIFT never imports torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+from .. import ImpError
+from .base import Extractor, Features
+
+# name -> (module in this package, class name)
+_REGISTRY: dict[str, tuple[str, str]] = {
+    "rootsift": ("rootsift", "RootSIFT"),
+    "superpoint": ("superpoint", "SuperPoint"),
+}
+
+#: The names `get_extractor` accepts.
+EXTRACTORS: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def get_extractor(
+    name: str,
+    max_keypoints: int | None = 2048,
+    device: str = "cpu",
+    weights: str | os.PathLike[str] | None = None,
+) -> Extractor:
+    """Build the extractor called `name` (case-insensitive); ImpError for an unknown name.
+
+    `weights` is the weight file of learned extractors; types without weights ignore it,
+    as CPU-only types ignore `device`.
+    """
+    key = str(name).strip().lower()
+    if key not in _REGISTRY:
+        raise ImpError(f"unknown feature type {name!r}; known: {', '.join(EXTRACTORS)}")
+    module_name, class_name = _REGISTRY[key]
+    extractor_class = getattr(importlib.import_module(f".{module_name}", __name__), class_name)
+    return extractor_class.from_options(max_keypoints=max_keypoints, device=device, weights=weights)
+
+
+__all__ = ["EXTRACTORS", "Extractor", "Features", "get_extractor"]

@@ -7,6 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
+from .. import ImpError
 from ..io.images import LoadedImage
 
 
@@ -41,9 +42,33 @@ class Features:
 
 
 class Extractor(Protocol):
-    """Turns a loaded image into Features (coordinates in original pixels)."""
+    """Turns a loaded image into Features (coordinates in original pixels).
+
+    Each implementation also offers the classmethod
+    `from_options(max_keypoints=..., device=..., weights=...)`, which the registry in
+    `impcli.features` calls; options a type has no use for are ignored.
+    """
 
     name: str
     descriptor_dim: int
 
     def extract(self, image: LoadedImage) -> Features: ...
+
+
+def check_max_keypoints(max_keypoints: int | None) -> int | None:
+    """Validate a keypoint budget: a positive integer, or None for no limit."""
+    if max_keypoints is None:
+        return None
+    if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or max_keypoints < 1:
+        raise ImpError(f"max_keypoints must be a positive integer or None, not {max_keypoints!r}")
+    return int(max_keypoints)
+
+
+def rank_keypoints(xy: np.ndarray, scores: np.ndarray, limit: int | None = None) -> np.ndarray:
+    """Indices of the `limit` best keypoints, best first.
+
+    Ties in score are broken by y, then x, so that the order (and therefore which points
+    survive the cut) does not depend on the detector's internal order.
+    """
+    order = np.lexsort((xy[:, 0], xy[:, 1], -scores))
+    return order if limit is None else order[:limit]

@@ -1,19 +1,44 @@
-"""Loading images: formats, EXIF orientation, bit depth, and resizing with a remembered scale."""
+"""Loading images: formats, EXIF orientation, bit depth, and resizing with a remembered scale.
+
+Everything ends as one grey float32 image in [0, 1] plus the scale that maps its pixels back
+to the ORIGINAL image (the image as displayed, i.e. after EXIF orientation).
+"""
 
 from __future__ import annotations
 
+import os
+import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator, Union
 
+import cv2
 import numpy as np
+from PIL import Image, ImageFile, ImageOps
+
+from .. import ImpError
+
+#: Formats we open. Limiting Pillow to these keeps it from "recognising" arbitrary bytes
+#: as one of its rarer formats. PGM/PBM belong to Pillow's PPM plugin.
+SUPPORTED_FORMATS: tuple[str, ...] = ("JPEG", "PNG", "PPM", "TIFF", "WEBP", "BMP", "GIF", "JPEG2000")
+
+#: An image needs at least this many pixels per side to have a gradient at all.
+MIN_SIDE = 2
+
+# ITU-R BT.601 luma, the weights Pillow and OpenCV use for grey conversion.
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+ImageSource = Union[str, os.PathLike, np.ndarray]
 
 
 @dataclass
 class LoadedImage:
     """An image ready for feature extraction.
 
-    gray: (h, w) float32 in [0, 1], the RESIZED image; scale: (sx, sy) such that
-    original_xy = resized_xy * scale; original_size: (width, height) before resizing.
+    gray: (h, w) float32 in [0, 1], the RESIZED image; scale: (sx, sy), the size of one resized
+    pixel in original pixels; original_size: (width, height) before resizing (after EXIF
+    orientation). Coordinates follow the pixel-centre convention, see `to_original`.
     """
 
     gray: np.ndarray
@@ -31,3 +56,176 @@ class LoadedImage:
         # Pixel centres: x_orig + 0.5 = (x_res + 0.5) * s.
         s = np.asarray(self.scale, np.float32)
         return (xy + 0.5) * s - 0.5
+
+
+def load_image(source: ImageSource, resize: int | None = 1024) -> LoadedImage:
+    """Load an image file or array as grey float32, its long side at most `resize` pixels.
+
+    `source` is a path (JPEG, PNG, PGM/PPM, TIFF, WebP, BMP, GIF) or a numpy array (uint8,
+    uint16 or float; HxW, HxWx3 or HxWx4, colour in RGB order). `resize` None or 0 keeps the
+    original size; images are never upscaled. Raises ImpError on any unreadable input.
+    """
+    target = _check_resize(resize)
+    if isinstance(source, np.ndarray):
+        gray, path = _gray_from_array(source, "array"), None
+    elif isinstance(source, (str, os.PathLike)):
+        path = os.fspath(source)
+        gray = _gray_from_file(Path(path))
+    else:
+        raise ImpError(f"cannot load an image from a {type(source).__name__}; give a path or a numpy array")
+    return _resized(gray, target, path)
+
+
+def _check_resize(resize: int | None) -> int | None:
+    """Validate `resize`; None means no limit on the long side."""
+    if resize is None or resize == 0:
+        return None
+    if isinstance(resize, bool) or not isinstance(resize, (int, np.integer)) or resize < 0:
+        raise ImpError(f"resize must be a positive integer, 0 or None, not {resize!r}")
+    return int(resize)
+
+
+def _resized(gray: np.ndarray, target: int | None, path: str | None) -> LoadedImage:
+    """Shrink `gray` so its long side is at most `target`, remembering the per-axis scale."""
+    h, w = gray.shape
+    name = path if path is not None else "array"
+    if w < MIN_SIDE or h < MIN_SIDE:
+        raise ImpError(f"image too small: {name} is {w}x{h} pixels, need at least {MIN_SIDE}x{MIN_SIDE}")
+    if target is None or max(w, h) <= target:
+        return LoadedImage(gray, (1.0, 1.0), (w, h), path)
+    factor = target / max(w, h)
+    new_w = min(w, max(MIN_SIDE, round(w * factor)))
+    new_h = min(h, max(MIN_SIDE, round(h * factor)))
+    # INTER_AREA averages the source pixels under each target pixel: no aliasing when shrinking.
+    small = cv2.resize(gray, (new_w, new_h), interpolation=cv2.INTER_AREA)
+    # Per-axis scales, exact for the rounded size, so that borders map onto borders.
+    return LoadedImage(small, (w / new_w, h / new_h), (w, h), path)
+
+
+# --- files -----------------------------------------------------------------------------------
+
+
+def _gray_from_file(path: Path) -> np.ndarray:
+    """Decode an image file to grey float32 in [0, 1], EXIF orientation applied."""
+    if not path.exists():
+        raise ImpError(f"image not found: {path}")
+    if path.is_dir():
+        raise ImpError(f"not an image file but a directory: {path}")
+    if path.stat().st_size == 0:
+        raise ImpError(f"image file is empty (0 bytes): {path}")
+    with _strict_pillow():
+        try:
+            with Image.open(path, formats=SUPPORTED_FORMATS) as image:
+                image.load()
+                image = _oriented(image)
+                array = np.asarray(_decodable(image))
+        except Image.UnidentifiedImageError:
+            formats = ", ".join(SUPPORTED_FORMATS)
+            raise ImpError(f"unknown or corrupt image format: {path} (supported: {formats})") from None
+        except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+            raise ImpError(f"image too large to load safely: {path} ({_first_line(exc)})") from None
+        except Exception as exc:  # noqa: BLE001 - Pillow's decoders raise many types for bad data
+            raise ImpError(f"cannot read image {path}: {_first_line(exc)}") from None
+    return _gray_from_array(array, str(path))
+
+
+@contextmanager
+def _strict_pillow() -> Iterator[None]:
+    """Make Pillow fail on truncated files and on decompression bombs instead of warning.
+
+    Pillow decodes truncated files partially (grey padding) when LOAD_TRUNCATED_IMAGES is set,
+    and only warns for huge images below twice its pixel limit; both must be errors here.
+    The global flag is restored afterwards, whoever set it.
+    """
+    previous = ImageFile.LOAD_TRUNCATED_IMAGES
+    ImageFile.LOAD_TRUNCATED_IMAGES = False
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            yield
+    finally:
+        ImageFile.LOAD_TRUNCATED_IMAGES = previous
+
+
+def _oriented(image: Image.Image) -> Image.Image:
+    """Apply the EXIF orientation tag, so that the image is what a viewer shows."""
+    try:
+        return ImageOps.exif_transpose(image)
+    except Exception:  # noqa: BLE001 - broken EXIF is metadata damage; the pixels are still good
+        return image
+
+
+def _decodable(image: Image.Image) -> Image.Image:
+    """Bring rare Pillow modes to one that numpy reads directly: L, I;16*, I, F, RGB or RGBA."""
+    if image.mode in ("L", "I", "F", "RGB", "RGBA") or image.mode.startswith("I;16"):
+        return image
+    if image.mode in ("P", "PA", "LA", "La", "RGBa"):
+        # Palette images may carry transparency; RGBA keeps Pillow from warning about it.
+        return image.convert("RGBA")
+    # 1-bit, CMYK, YCbCr, LAB, HSV ...: Pillow knows how to get RGB from each.
+    return image.convert("RGB")
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type when it has none."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+# --- arrays ----------------------------------------------------------------------------------
+
+
+def _gray_from_array(array: np.ndarray, name: str) -> np.ndarray:
+    """Turn an HxW, HxWx1, HxWx3 (RGB) or HxWx4 (RGBA) array into grey float32 in [0, 1]."""
+    if array.ndim == 3 and array.shape[2] == 1:
+        array = array[:, :, 0]
+    if array.ndim == 3 and array.shape[2] == 4:
+        # Alpha says how much of a pixel is covered, not how bright it is; like OpenCV and
+        # Pillow we keep the colour and drop alpha.
+        array = array[:, :, :3]
+    if not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)):
+        raise ImpError(f"unsupported image shape {array.shape} for {name}: need HxW, HxWx3 or HxWx4")
+    if array.size == 0:
+        raise ImpError(f"image too small: {name} has shape {array.shape}")
+    if not array.dtype.isnative:
+        # Big-endian 16-bit data (PGM, some TIFFs) would not compare equal to np.uint16.
+        array = array.astype(array.dtype.newbyteorder("="))
+    unit = _to_unit_range(array, name)
+    if unit.ndim == 3:
+        unit = unit @ _LUMA
+    return np.ascontiguousarray(unit, dtype=np.float32)
+
+
+def _to_unit_range(array: np.ndarray, name: str) -> np.ndarray:
+    """Scale intensities to [0, 1] according to the array's type.
+
+    uint8 and uint16 are divided by their full range (so 16-bit data keeps its precision).
+    Other integers (Pillow's 32-bit "I" mode) are treated as 16-bit when they fit.
+    Floats inside [0, 1] are kept; other floats are stretched linearly to [0, 1].
+    """
+    if array.dtype == np.bool_:
+        return array.astype(np.float32)
+    if array.dtype == np.uint8:
+        return array.astype(np.float32) / 255.0
+    if array.dtype == np.uint16:
+        return array.astype(np.float32) / 65535.0
+    if np.issubdtype(array.dtype, np.integer):
+        lo, hi = int(array.min()), int(array.max())
+        if lo >= 0 and hi <= 65535:
+            return array.astype(np.float32) / 65535.0
+        return _stretched(array.astype(np.float64))
+    if np.issubdtype(array.dtype, np.floating):
+        if not np.all(np.isfinite(array)):
+            raise ImpError(f"image {name} contains NaN or infinite values")
+        if array.min() >= 0.0 and array.max() <= 1.0:
+            return array.astype(np.float32)
+        return _stretched(array.astype(np.float64))
+    raise ImpError(f"unsupported pixel type {array.dtype} for {name}")
+
+
+def _stretched(array: np.ndarray) -> np.ndarray:
+    """Map the value range of `array` linearly onto [0, 1]; a constant image becomes 0."""
+    lo, hi = float(array.min()), float(array.max())
+    if hi <= lo:
+        return np.zeros(array.shape, np.float32)
+    return ((array - lo) / (hi - lo)).astype(np.float32)

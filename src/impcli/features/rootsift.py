@@ -1,0 +1,116 @@
+"""RootSIFT: OpenCV's SIFT keypoints with Hellinger-normalised descriptors (Arandjelovic 2012).
+
+Comparing sqrt(L1-normalised SIFT) vectors with the Euclidean distance equals comparing the
+original histograms with the Hellinger kernel, which matches better than plain SIFT.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..io.images import LoadedImage
+from .base import Features, check_max_keypoints, rank_keypoints
+
+
+class RootSIFT:
+    """SIFT detector + RootSIFT descriptor, top `max_keypoints` by detector response."""
+
+    name = "rootsift"
+    descriptor_dim = 128
+
+    def __init__(
+        self,
+        max_keypoints: int | None = 2048,
+        contrast_threshold: float = 0.02,
+        edge_threshold: float = 10.0,
+        n_octave_layers: int = 3,
+        sigma: float = 1.6,
+    ) -> None:
+        """`contrast_threshold` is half OpenCV's default (0.04): the top-N cut already keeps the
+        strongest points on textured images, and on low-texture (indoor) images the default
+        leaves only a few hundred candidates at 640x480."""
+        self.max_keypoints = check_max_keypoints(max_keypoints)
+        self.contrast_threshold = float(contrast_threshold)
+        self.edge_threshold = float(edge_threshold)
+        self.n_octave_layers = int(n_octave_layers)
+        self.sigma = float(sigma)
+
+    @classmethod
+    def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None) -> "RootSIFT":
+        """Registry constructor; SIFT runs on the CPU and has no weights, so both are ignored."""
+        return cls(max_keypoints=max_keypoints)
+
+    def _sift(self) -> cv2.SIFT:
+        # nfeatures=0: OpenCV's own cut keeps ties and duplicates; we rank ourselves.
+        # Precise upscaling: the default 2x upsampling of the first octave shifts every
+        # keypoint by +0.25 pixel (more after our resize), a bias that reaches the pose.
+        return cv2.SIFT_create(
+            nfeatures=0,
+            nOctaveLayers=self.n_octave_layers,
+            contrastThreshold=self.contrast_threshold,
+            edgeThreshold=self.edge_threshold,
+            sigma=self.sigma,
+            enable_precise_upscale=True,
+        )
+
+    def extract(self, image: LoadedImage) -> Features:
+        """Detect, keep the strongest distinct keypoints, describe them; coordinates in original pixels."""
+        gray8 = np.clip(np.rint(image.gray * 255.0), 0, 255).astype(np.uint8)  # SIFT takes 8-bit only
+        # A fresh detector per call: cheap, and safe when extractors are shared across threads.
+        sift = self._sift()
+        detected = sift.detect(gray8, None)
+        if not detected:
+            return Features.empty(image.original_size, self.descriptor_dim)
+
+        xy, response = _geometry(detected)
+        chosen = _strongest_per_location(xy, response)
+        chosen = chosen[rank_keypoints(xy[chosen], response[chosen], self.max_keypoints)]
+        # Describing only the chosen points costs a fraction of describing all candidates.
+        described, sift_descriptors = sift.compute(gray8, [detected[i] for i in chosen])
+        if sift_descriptors is None or len(described) == 0:
+            return Features.empty(image.original_size, self.descriptor_dim)
+
+        xy, response = _geometry(described)
+        descriptors, valid = root_sift(sift_descriptors)
+        xy, response, descriptors = xy[valid], response[valid], descriptors[valid]
+        if len(xy) == 0:
+            return Features.empty(image.original_size, self.descriptor_dim)
+        order = rank_keypoints(xy, response)
+        scores = response[order] / max(float(response.max()), np.finfo(np.float32).tiny)
+        return Features(
+            image.to_original(xy[order]).astype(np.float32),
+            scores.astype(np.float32),
+            descriptors[order],
+            image.original_size,
+        )
+
+
+def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """RootSIFT vectors (unit L2 norm) and a mask of the rows that were not all zero."""
+    d = np.maximum(descriptors.astype(np.float32), 0.0)
+    l1 = d.sum(axis=1, keepdims=True)
+    valid = l1[:, 0] > eps
+    root = np.sqrt(d / np.maximum(l1, eps))
+    # sqrt of an L1-unit vector already has unit L2 norm; renormalise only for rounding.
+    root /= np.maximum(np.linalg.norm(root, axis=1, keepdims=True), eps)
+    return root.astype(np.float32), valid
+
+
+def _geometry(keypoints: "list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...]") -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) positions and (N,) responses of OpenCV keypoints."""
+    xy = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
+    response = np.array([k.response for k in keypoints], np.float32)
+    return xy, response
+
+
+def _strongest_per_location(xy: np.ndarray, response: np.ndarray) -> np.ndarray:
+    """Indices keeping one keypoint per position, the strongest.
+
+    SIFT emits a copy of a keypoint for every dominant orientation; copies would crowd out
+    other points in the top-N and give the matcher identical positions to choose between.
+    """
+    by_strength = rank_keypoints(xy, response)
+    # np.unique reports the first occurrence of each position, i.e. the strongest one.
+    _, first = np.unique(xy[by_strength], axis=0, return_index=True)
+    return by_strength[np.sort(first)]
