@@ -1,0 +1,299 @@
+"""A training cache of synthetic pairs: features and ground truth computed once, stored in shards.
+
+Rendering, feature extraction and ground truth cost about half a second a pair, far more
+than a training step can spare, so pairs are prepared ahead into ``.npz`` shards:
+
+``shard_<first seed>_<count>.npz`` holds the pairs of seeds ``first .. first + count - 1``
+(a seed that yields no valid scene is skipped and absent from ``seeds``). Per-keypoint
+arrays of all pairs are concatenated; ``offsets*`` (P + 1) slice them per pair.
+
+=================  ===========  ==============================================
+key                dtype        shape / meaning
+=================  ===========  ==============================================
+seeds              int64        (P,) generator seed of each pair
+kinds              <U16         (P,) scene kind
+image_size0/1      int32        (P, 2) (width, height)
+K0, K1, R          float64      (P, 3, 3); (R, t) is T_0to1, X1 = R X0 + t
+t                  float64      (P, 3)
+offsets0/1         int64        (P + 1,) keypoint slices of view 0 / 1
+keypoints0/1       float32      (N, 2) pixels, pixel centres at integers
+scores0/1          float32      (N,)
+descriptors0/1     float16      (N, D) RootSIFT
+unmatched0/1       bool         (N,) keypoint has surely no counterpart
+match_offsets      int64        (P + 1,) slices of ``matches``
+matches            int16        (M, 2) indices into the pair's keypoints0/1
+=================  ===========  ==============================================
+
+Keypoints that are neither matched nor unmatched are "ignored" by the loss. Every shard is
+written to a temporary file and renamed, so an interrupted build resumes by skipping the
+shards that exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .groundtruth import ground_truth_matches
+from .synthetic import TextureBank, generate_pair
+
+CACHE_VERSION = 1
+_SHARD_GLOB = "shard_*.npz"
+
+
+@dataclass(frozen=True)
+class CacheSpec:
+    """What a cache is made of; shards from different specs must not be mixed in one folder."""
+
+    texture_dir: str
+    max_keypoints: int
+    size: tuple[int, int]
+    extractor: str = "rootsift"
+    version: int = CACHE_VERSION
+
+    def to_json(self) -> dict:
+        return {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
+                "extractor": self.extractor, "version": self.version}
+
+
+def shard_name(first_seed: int, count: int) -> str:
+    return f"shard_{first_seed:09d}_{count:05d}.npz"
+
+
+def _shard_plan(start_seed: int, num_pairs: int, shard_size: int) -> list[tuple[int, int]]:
+    """(first seed, count) of each shard covering seeds start_seed .. start_seed + num_pairs - 1."""
+    return [(s, min(shard_size, start_seed + num_pairs - s)) for s in range(start_seed, start_seed + num_pairs, shard_size)]
+
+
+def _pair_record(seed: int, bank: TextureBank, extractor, spec: CacheSpec) -> dict | None:
+    """Render one pair, extract features, compute ground truth; None if the seed has no scene."""
+    from ..io.images import load_image
+
+    try:
+        pair = generate_pair(seed, bank, size=spec.size)
+    except RuntimeError:
+        return None
+    f0 = extractor.extract(load_image(pair.image0, resize=None))
+    f1 = extractor.extract(load_image(pair.image1, resize=None))
+    matches, un0, un1 = ground_truth_matches(f0.keypoints, f1.keypoints, pair.depth0, pair.depth1,
+                                             pair.K0, pair.K1, pair.R, pair.t)
+    return {"seed": seed, "kind": pair.scene_kind, "f0": f0, "f1": f1, "K0": pair.K0, "K1": pair.K1,
+            "R": pair.R, "t": pair.t, "matches": matches, "unmatched0": un0, "unmatched1": un1}
+
+
+def _pack(records: list[dict]) -> dict[str, np.ndarray]:
+    """Concatenate per-pair records into the shard arrays described in the module docstring."""
+    out: dict[str, np.ndarray] = {
+        "seeds": np.array([r["seed"] for r in records], np.int64),
+        "kinds": np.array([r["kind"] for r in records], "<U16"),
+        "K0": np.array([r["K0"] for r in records], np.float64).reshape(-1, 3, 3),
+        "K1": np.array([r["K1"] for r in records], np.float64).reshape(-1, 3, 3),
+        "R": np.array([r["R"] for r in records], np.float64).reshape(-1, 3, 3),
+        "t": np.array([r["t"] for r in records], np.float64).reshape(-1, 3),
+    }
+    for v in (0, 1):
+        feats = [r[f"f{v}"] for r in records]
+        counts = [len(f) for f in feats]
+        dim = feats[0].dim if feats else 128
+        out[f"image_size{v}"] = np.array([f.image_size for f in feats], np.int32).reshape(-1, 2)
+        out[f"offsets{v}"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        out[f"keypoints{v}"] = np.concatenate([f.keypoints for f in feats] or [np.zeros((0, 2))]).astype(np.float32).reshape(-1, 2)
+        out[f"scores{v}"] = np.concatenate([f.scores for f in feats] or [np.zeros(0)]).astype(np.float32)
+        out[f"descriptors{v}"] = np.concatenate([f.descriptors for f in feats] or [np.zeros((0, dim))]).astype(np.float16).reshape(-1, dim)
+        out[f"unmatched{v}"] = np.concatenate([r[f"unmatched{v}"] for r in records] or [np.zeros(0, bool)]).astype(bool)
+    m = [r["matches"] for r in records]
+    out["match_offsets"] = np.concatenate([[0], np.cumsum([len(x) for x in m])]).astype(np.int64)
+    # int16 holds indices up to 32767: enough for any max_keypoints a cache is built with.
+    out["matches"] = np.concatenate(m or [np.zeros((0, 2))]).astype(np.int16).reshape(-1, 2)
+    return out
+
+
+def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpec) -> dict:
+    """Build (or skip, if it exists) one shard; returns a small summary for progress reports."""
+    from ..features import get_extractor
+
+    path = Path(out_dir) / shard_name(first_seed, count)
+    if path.exists():
+        return {"path": str(path), "skipped": True, "pairs": 0}
+    t0 = time.perf_counter()
+    bank = TextureBank(spec.texture_dir)
+    extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints)
+    if spec.max_keypoints > np.iinfo(np.int16).max:
+        raise ValueError("max_keypoints must fit int16 match indices")
+    records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
+    arrays = _pack(records)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, path)
+    n0 = np.diff(arrays["offsets0"])
+    return {"path": str(path), "skipped": False, "pairs": len(records), "seconds": time.perf_counter() - t0,
+            "mean_keypoints": float(n0.mean()) if len(n0) else 0.0,
+            "mean_matches": float(np.diff(arrays["match_offsets"]).mean()) if len(records) else 0.0}
+
+
+def _build_shard_task(args: tuple) -> dict:
+    # One OpenCV thread per worker process: the parallelism is across processes.
+    cv2.setNumThreads(1)
+    return build_shard(*args)
+
+
+def _check_spec(out_dir: Path, spec: CacheSpec) -> None:
+    meta = out_dir / "cache.json"
+    if meta.exists():
+        old = json.loads(meta.read_text())
+        if old != spec.to_json():
+            raise ValueError(f"{out_dir} holds a cache built with {old}, not {spec.to_json()}; use another folder")
+    else:
+        tmp = meta.with_name(meta.name + ".tmp")
+        tmp.write_text(json.dumps(spec.to_json(), indent=2))
+        os.replace(tmp, meta)
+
+
+def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: int = 1, max_keypoints: int = 1024,
+                texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
+                size: tuple[int, int] = (640, 480)) -> list[Path]:
+    """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
+
+    Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
+    and an interrupted build resumes where it stopped (existing shards are skipped).
+    """
+    from .synthetic import default_texture_dir
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tex = Path(texture_dir) if texture_dir is not None else default_texture_dir()
+    spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])))
+    _check_spec(out, spec)
+    plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
+    tasks = [(str(out), first, count, spec) for first, count in plan]
+    t0 = time.perf_counter()
+    done_pairs = 0
+    paths = []
+
+    def report(i: int, summary: dict) -> None:
+        nonlocal done_pairs
+        paths.append(Path(summary["path"]))
+        if not progress:
+            return
+        name = Path(summary["path"]).name
+        if summary["skipped"]:
+            print(f"[{i}/{len(tasks)}] {name}: exists, skipped", file=sys.stderr, flush=True)
+            return
+        done_pairs += summary["pairs"]
+        rate = done_pairs / max(time.perf_counter() - t0, 1e-9)
+        print(f"[{i}/{len(tasks)}] {name}: {summary['pairs']} pairs in {summary['seconds']:.0f}s, "
+              f"{summary['mean_keypoints']:.0f} kpts, {summary['mean_matches']:.0f} matches a pair; "
+              f"{rate:.2f} pairs/s overall", file=sys.stderr, flush=True)
+
+    if workers <= 1:
+        previous = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            for i, task in enumerate(tasks, 1):
+                report(i, build_shard(*task))
+        finally:
+            cv2.setNumThreads(previous)
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for i, summary in enumerate(pool.imap_unordered(_build_shard_task, tasks), 1):
+                report(i, summary)
+    return sorted(paths)
+
+
+class CachedPairs:
+    """Random access to the pairs of a cache folder, as dicts of numpy arrays.
+
+    Shards are read whole on first use and kept (at most ``max_shards_in_memory`` of them,
+    least recently used dropped first; None keeps all: about 0.5 MB a pair at 1024 keypoints).
+    """
+
+    def __init__(self, root: str | Path, max_shards_in_memory: int | None = None):
+        self.root = Path(root)
+        self.shards = sorted(self.root.glob(_SHARD_GLOB))
+        if not self.shards:
+            raise FileNotFoundError(f"no cache shards ({_SHARD_GLOB}) in {self.root}")
+        self._index: list[tuple[int, int]] = []
+        self.seeds: list[int] = []
+        for s, path in enumerate(self.shards):
+            with np.load(path) as z:
+                seeds = z["seeds"]
+            self._index += [(s, i) for i in range(len(seeds))]
+            self.seeds += [int(x) for x in seeds]
+        self._loaded: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self._max = max_shards_in_memory
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def _shard(self, s: int) -> dict[str, np.ndarray]:
+        data = self._loaded.get(s)
+        if data is None:
+            with np.load(self.shards[s]) as z:
+                data = {k: z[k] for k in z.files}
+            self._loaded[s] = data
+            if self._max is not None and len(self._loaded) > self._max:
+                self._loaded.popitem(last=False)
+        else:
+            self._loaded.move_to_end(s)
+        return data
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        """Pair ``index``: keypoints0/1 (N, 2), scores0/1, descriptors0/1 (N, D) float32,
+        image_size0/1 (w, h), K0, K1, R, t, matches (M, 2) int64, unmatched0/1 bool, seed."""
+        if index < 0:
+            index += len(self)
+        s, i = self._index[index]
+        z = self._shard(s)
+        item: dict[str, np.ndarray] = {}
+        for v in (0, 1):
+            a, b = z[f"offsets{v}"][i], z[f"offsets{v}"][i + 1]
+            item[f"keypoints{v}"] = z[f"keypoints{v}"][a:b]
+            item[f"scores{v}"] = z[f"scores{v}"][a:b]
+            item[f"descriptors{v}"] = z[f"descriptors{v}"][a:b].astype(np.float32)
+            item[f"unmatched{v}"] = z[f"unmatched{v}"][a:b]
+            item[f"image_size{v}"] = z[f"image_size{v}"][i]
+        a, b = z["match_offsets"][i], z["match_offsets"][i + 1]
+        item["matches"] = z["matches"][a:b].astype(np.int64)
+        for key in ("K0", "K1", "R", "t"):
+            item[key] = z[key][i]
+        item["seed"] = np.int64(z["seeds"][i])
+        return item
+
+
+def load_cache(root: str | Path, max_shards_in_memory: int | None = None) -> CachedPairs:
+    """Open a cache folder built by :func:`build_cache`."""
+    return CachedPairs(root, max_shards_in_memory)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m impcli.datasets.cache",
+                                     description="Build a cache of synthetic training pairs (RootSIFT features + ground truth).")
+    parser.add_argument("out", help="cache folder")
+    parser.add_argument("--start", type=int, default=0, help="first seed")
+    parser.add_argument("--num", type=int, default=4000, help="number of pairs (seeds)")
+    parser.add_argument("--workers", type=int, default=1, help="processes")
+    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--textures", default=None, help="folder of texture photographs")
+    parser.add_argument("--shard-size", type=int, default=200)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    args = parser.parse_args(argv)
+    paths = build_cache(args.out, args.start, args.num, workers=args.workers, max_keypoints=args.max_keypoints,
+                        texture_dir=args.textures, shard_size=args.shard_size, size=(args.width, args.height))
+    print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
