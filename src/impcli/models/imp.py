@@ -30,7 +30,9 @@ class IMPConfig:
     encoder_layers: tuple[int, ...] = (32, 64, 128, 256)
     sinkhorn_iterations: int = 10
     match_threshold: float = 0.2  # theta_m
-    descriptor_scale: float = 1.0  # multiplies input descriptors (RootSIFT is unit-norm)
+    # Multiplies the (unit-norm) input descriptors so that the untrained network already
+    # matches like a sharp descriptor matcher: <25 d0, 25 d1> / sqrt(128) spans ~55 logits.
+    descriptor_scale: float = 25.0
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -29,12 +29,9 @@ class PoseEstimate:
         return self.geometry.F is not None
 
 
-def processing_scale(size: tuple[int, int], resize: int | None) -> float:
-    """Original pixels per processed pixel for an image of `size` loaded with `resize`."""
-    long_side = max(size)
-    if not resize or long_side <= resize:
-        return 1.0
-    return long_side / resize
+def ransac_threshold_px(size0: tuple[int, int], size1: tuple[int, int], px_at_640: float) -> float:
+    """The estimator threshold in original pixels: px_at_640 scaled with the larger image."""
+    return px_at_640 * max(max(size0), max(size1)) / 640.0
 
 
 def _pose_from_prior(geometry: TwoViewGeometry, x0, x1, size0, size1) -> tuple[np.ndarray | None, np.ndarray | None]:

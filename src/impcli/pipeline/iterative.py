@@ -17,7 +17,7 @@ from ..geometry.pose import pose_change
 from ..models.imp import IMP
 from ..models.pooling import adaptive_pooling
 from ..models.sinkhorn import mutual_matches
-from .geometry import PoseEstimate, estimate_pose, processing_scale
+from .geometry import PoseEstimate, estimate_pose, ransac_threshold_px
 from .options import MatcherOptions
 
 
@@ -81,7 +81,7 @@ def run_loop(
     theta_m = cfg.match_threshold if opts.match_threshold is None else opts.match_threshold
     num_blocks = min(opts.num_blocks or cfg.num_blocks, cfg.num_blocks)
     size0, size1 = feats0.image_size, feats1.image_size
-    ransac_px = opts.ransac_threshold * max(processing_scale(size0, opts.resize), processing_scale(size1, opts.resize))
+    ransac_px = ransac_threshold_px(size0, size1, opts.ransac_threshold)
     pooling = opts.use_pooling
 
     k0, s0, d0, z0 = _to_tensors(feats0, device)
@@ -130,8 +130,7 @@ def run_loop(
         if pooling and not converged and not is_last:
             ratio = 1.0
             if opts.pose_uncertainty:
-                ok = estimate is not None and estimate.ok and len(pairs) > 0
-                ratio = estimate.geometry.num_inliers / len(pairs) if ok else 0.0
+                ratio = estimate.geometry.inlier_ratio if estimate is not None and estimate.ok else 0.0
             sel0, sel1 = adaptive_pooling(log_p, attention, theta_m * ratio, opts.min_pool_keypoints)
             if len(sel0) < len(keep0):
                 x0, keep0 = x0.index_select(1, sel0), keep0[sel0]

@@ -16,7 +16,7 @@ from ..features.base import Features
 from ..io.images import load_image
 from ..models.imp import IMP, load_model
 from ..weights import resolve_weights
-from .geometry import estimate_pose, processing_scale
+from .geometry import estimate_pose, ransac_threshold_px
 from .iterative import run_loop
 from .options import MatcherOptions
 from .result import MatchResult
@@ -138,12 +138,11 @@ class Matcher:
             flags += outcome.flags
 
         # The final geometry comes from the final matches.
-        scale = max(processing_scale(feats0.image_size, self.options.resize),
-                    processing_scale(feats1.image_size, self.options.resize))
         x0 = feats0.keypoints[matches[:, 0]] if len(matches) else np.zeros((0, 2), np.float32)
         x1 = feats1.keypoints[matches[:, 1]] if len(matches) else np.zeros((0, 2), np.float32)
         final = estimate_pose(x0, x1, feats0.image_size, feats1.image_size, K0, K1,
-                              self.options.ransac_threshold * scale, self.options.ransac_confidence)
+                              ransac_threshold_px(feats0.image_size, feats1.image_size, self.options.ransac_threshold),
+                              self.options.ransac_confidence)
         g = final.geometry
         if g.F is None:
             flags.append("no_geometry" if not g.flag else f"no_geometry:{g.flag}")

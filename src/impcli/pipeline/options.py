@@ -32,7 +32,8 @@ class MatcherOptions:
     pooling: bool | None = None  # None = on for eimp, off for imp
     pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
     min_pool_keypoints: int = 256
-    # Robust estimator threshold in pixels of the processed (resized) image.
+    # Robust estimator threshold in px for an image whose long side is 640 px, scaled with
+    # the image size (SuperGlue's protocol uses 1 px at 640 px).
     ransac_threshold: float = 1.0
     ransac_confidence: float = 0.9999
 

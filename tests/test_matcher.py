@@ -1,0 +1,156 @@
+"""The test-time procedure: early stop, pose-guided matching, EIMP index maps, degenerate input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from impcli import ImpError, Matcher
+from impcli.features.base import Features
+from impcli.geometry.epipolar import sampson_distance
+from impcli.models.imp import IMP, IMPConfig
+from impcli.models.sinkhorn import log_optimal_transport
+from impcli.pipeline.iterative import pose_guided_matches
+
+DATA = Path(__file__).parent / "data"
+# A mild homography: the "easy pair" of an image and a slightly warped copy.
+H_MILD = np.array([[0.97, 0.03, 12.0], [-0.02, 0.98, 8.0], [2e-5, 1e-5, 1.0]])
+
+
+def untrained(num_blocks: int = 6) -> IMP:
+    """Zero residuals: every block assigns like a sharp descriptor matcher (deterministic)."""
+    return IMP(IMPConfig(num_blocks=num_blocks))
+
+
+@pytest.fixture(scope="module")
+def image0() -> np.ndarray:
+    return cv2.cvtColor(cv2.imread(str(DATA / "herzjesu_0.jpg")), cv2.COLOR_BGR2RGB)
+
+
+@pytest.fixture(scope="module")
+def warped(image0) -> np.ndarray:
+    h, w = image0.shape[:2]
+    return cv2.warpPerspective(image0, H_MILD, (w, h))
+
+
+def test_early_stop_triggers_on_an_easy_pair_not_before_block_three(image0, warped) -> None:
+    m = Matcher(model=untrained(6), max_keypoints=512, resize=640)
+    r = m.match(image0, warped)
+    blocks = [it for it in r.iterations if "block" in it]
+    assert 3 <= len(blocks) < 6
+    assert "pose_change_deg" in blocks[-1] and blocks[-1]["pose_change_deg"] < 1.5
+    # Poses are estimated from the third block on, never before.
+    assert all("inliers" not in it for it in blocks[:2])
+    assert r.F is not None and r.num_inliers > 50
+
+    full = Matcher(model=untrained(6), max_keypoints=512, resize=640, early_stop=False).match(image0, warped)
+    assert len([it for it in full.iterations if "block" in it]) == 6
+
+
+def test_matches_follow_the_true_homography(image0, warped) -> None:
+    r = Matcher(model=untrained(4), max_keypoints=512, resize=640).match(image0, warped)
+    x0 = r.keypoints0[r.matches[:, 0]]
+    x1 = r.keypoints1[r.matches[:, 1]]
+    proj = cv2.perspectiveTransform(x0.reshape(-1, 1, 2).astype(np.float64), H_MILD).reshape(-1, 2)
+    err = np.linalg.norm(proj - x1, axis=1)
+    assert np.mean(err[r.inliers] < 3.0) > 0.9
+
+
+def test_pose_guided_matching_only_returns_matches_inside_the_band() -> None:
+    rng = np.random.default_rng(0)
+    kpts0 = torch.from_numpy(rng.uniform(0, 640, (300, 2)))
+    kpts1 = torch.from_numpy(rng.uniform(0, 640, (280, 2)))
+    log_p = log_optimal_transport(torch.randn(1, 300, 280, dtype=torch.float64) * 4, torch.tensor(1.0), 10)
+    F = np.array([[0.0, -1e-3, 0.1], [1e-3, 0.0, -0.3], [-0.1, 0.3, 1.0]])
+    for threshold in (2.0, 8.0):
+        matches0, scores0 = pose_guided_matches(log_p, kpts0, kpts1, F, threshold, match_threshold=0.01)
+        idx0 = torch.nonzero(matches0[0] >= 0).squeeze(1).numpy()
+        idx1 = matches0[0, idx0].numpy()
+        assert len(idx0) > 0
+        d = sampson_distance(F, kpts0.numpy()[idx0], kpts1.numpy()[idx1])
+        assert np.all(d <= threshold**2 + 1e-9)
+        assert np.all(scores0[0, idx0].numpy() > 0.01)
+
+
+def with_dustbin(model: IMP, score: float) -> IMP:
+    # Between the logits of true (cos ~0.9) and false (cos ~0.7) descriptor pairs, so that
+    # unmatched keypoints go to the dustbin as a trained model's do.
+    for head in model.assignments:
+        head.dustbin.data.fill_(score)
+    return model
+
+
+def test_eimp_prunes_for_real_and_returns_original_indices(image0) -> None:
+    # A crop: most keypoints of image 0 have no partner, so pooling has something to remove.
+    h, w = image0.shape[:2]
+    crop = np.ascontiguousarray(image0[: h // 2, : w // 2])
+    opts = dict(max_keypoints=1024, resize=None, early_stop=False, first_pose_block=1)
+    imp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="imp", **opts).match(image0, crop)
+    eimp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="eimp", min_pool_keypoints=64, **opts).match(
+        image0, crop
+    )
+    blocks = [it for it in eimp.iterations if "block" in it]
+    assert blocks[-1]["keypoints0"] < blocks[0]["keypoints0"]  # fewer keypoints in later blocks
+    assert np.array_equal(imp.keypoints0, eimp.keypoints0) and np.array_equal(imp.keypoints1, eimp.keypoints1)
+    # The crop is an identity transform: a match must join the same location in both images.
+    d = np.linalg.norm(eimp.keypoints0[eimp.matches[:, 0]] - eimp.keypoints1[eimp.matches[:, 1]], axis=1)
+    assert len(d) > 30 and np.mean(d < 1.0) > 0.95
+
+
+def features(xy: np.ndarray, size=(640, 480), seed: int = 0) -> Features:
+    rng = np.random.default_rng(seed)
+    desc = rng.random((len(xy), 128)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True).clip(1e-9)
+    return Features(xy.astype(np.float32), np.ones(len(xy), np.float32), desc, size)
+
+
+@pytest.mark.parametrize("n", [0, 1, 5, 7])
+def test_too_few_keypoints_give_no_geometry_and_no_exception(n: int) -> None:
+    xy = np.random.default_rng(n).uniform(0, 400, (n, 2))
+    f = features(xy)
+    r = Matcher(model=untrained(3)).match_features(f, f)
+    assert r.F is None and r.E is None
+    assert len(r.matches) <= n
+    assert any(flag.startswith("no_geometry") or flag == "few_keypoints" for flag in r.flags)
+    json.dumps(r.to_dict())
+
+
+def test_collinear_points_give_no_geometry() -> None:
+    s = np.linspace(0, 400, 60)
+    xy = np.stack([s, 0.5 * s + 10], 1)
+    f = features(xy)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    r = Matcher(model=untrained(3)).match_features(f, f, K, K)
+    assert len(r.matches) > 8  # identical descriptors do match ...
+    assert r.F is None and r.R is None  # ... but collinear points fix no geometry
+    assert not r.inliers.any()
+
+
+def test_intrinsics_give_essential_matrix_and_pose(image0, warped) -> None:
+    K = np.array([[600.0, 0, 320], [0, 600, 213], [0, 0, 1]])
+    m = Matcher(model=untrained(3), max_keypoints=512, resize=640)
+    with_k = m.match(image0, warped, K, K)
+    assert with_k.E is not None and with_k.R is not None and with_k.t is not None
+    assert with_k.E.shape == (3, 3) and abs(np.linalg.norm(with_k.t) - 1) < 1e-6
+    without = m.match(image0, warped)
+    assert without.F is not None and without.E is None and without.R is None
+    assert "early_stop_used_pinhole_prior" in without.flags
+    d = without.to_dict()
+    assert d["E"] is None and len(d["matches"]) == without.num_matches
+    json.dumps(d)
+    with pytest.raises(ImpError):
+        m.match_features(m.extract(image0), m.extract(warped), K, None)
+    with pytest.raises(ImpError):
+        m.match(image0, warped, np.eye(2), np.eye(2))
+
+
+def test_options_are_validated() -> None:
+    with pytest.raises(ImpError, match="mode"):
+        Matcher(model=untrained(2), mode="fast")
+    with pytest.raises(ImpError, match="features"):
+        Matcher(model=untrained(2), features="superpoint")
