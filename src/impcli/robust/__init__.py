@@ -1,1 +1,29 @@
-"""robust."""
+"""Robust two-view estimators (one module per backend; OpenCV is the default)."""
+
+from .opencv import (
+    DEGENERATE,
+    ESTIMATOR_FAILED,
+    INVALID_INPUT,
+    TOO_FEW_INLIERS,
+    TOO_FEW_MATCHES,
+    TwoViewGeometry,
+    estimate_essential,
+    estimate_fundamental,
+    estimate_homography,
+    estimate_two_view,
+    scaled_threshold,
+)
+
+__all__ = [
+    "DEGENERATE",
+    "ESTIMATOR_FAILED",
+    "INVALID_INPUT",
+    "TOO_FEW_INLIERS",
+    "TOO_FEW_MATCHES",
+    "TwoViewGeometry",
+    "estimate_essential",
+    "estimate_fundamental",
+    "estimate_homography",
+    "estimate_two_view",
+    "scaled_threshold",
+]
