@@ -220,18 +220,30 @@ class CachedPairs:
 
     def __init__(self, root: str | Path, max_shards_in_memory: int | None = None):
         self.root = Path(root)
-        self.shards = sorted(self.root.glob(_SHARD_GLOB))
-        if not self.shards:
-            raise FileNotFoundError(f"no cache shards ({_SHARD_GLOB}) in {self.root}")
-        self._index: list[tuple[int, int]] = []
+        self.shards: list[Path] = []
         self.seeds: list[int] = []
-        for s, path in enumerate(self.shards):
-            with np.load(path) as z:
-                seeds = z["seeds"]
-            self._index += [(s, i) for i in range(len(seeds))]
-            self.seeds += [int(x) for x in seeds]
+        self._index: list[tuple[int, int]] = []
         self._loaded: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._max = max_shards_in_memory
+        self.refresh()
+        if not self.shards:
+            raise FileNotFoundError(f"no cache shards ({_SHARD_GLOB}) in {self.root}")
+
+    def refresh(self) -> int:
+        """Add shards written since the last look (a cache still being built); returns how many.
+
+        New pairs get the next indices, so indices already handed out stay valid.
+        """
+        known = set(self.shards)
+        new = sorted(p for p in self.root.glob(_SHARD_GLOB) if p not in known)
+        for path in new:
+            with np.load(path) as z:
+                seeds = z["seeds"]
+            s = len(self.shards)
+            self.shards.append(path)
+            self._index += [(s, i) for i in range(len(seeds))]
+            self.seeds += [int(x) for x in seeds]
+        return len(new)
 
     def __len__(self) -> int:
         return len(self._index)

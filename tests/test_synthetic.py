@@ -1,0 +1,182 @@
+"""Synthetic training pairs: reproducibility, geometric consistency and ground-truth matches."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from impcli.datasets.cache import build_cache, load_cache
+from impcli.datasets.groundtruth import ground_truth_matches, interpolate_depth
+from impcli.datasets.synthetic import SyntheticPair, generate_pair
+
+
+@pytest.fixture(scope="module")
+def texture_dir(tmp_path_factory) -> Path:
+    """A few textured photographs drawn here, so the tests need no data folder."""
+    folder = tmp_path_factory.mktemp("textures")
+    rng = np.random.default_rng(7)
+    for k in range(5):
+        h, w = 240, 320
+        img = cv2.resize(rng.uniform(0, 255, (12, 16, 3)), (w, h), interpolation=cv2.INTER_CUBIC)
+        for _ in range(60):
+            colour = [int(c) for c in rng.integers(0, 256, 3)]
+            centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+            if rng.random() < 0.5:
+                cv2.circle(img, centre, int(rng.integers(3, 25)), colour, -1)
+            else:
+                cv2.rectangle(img, centre, (centre[0] + int(rng.integers(4, 40)), centre[1] + int(rng.integers(4, 40))), colour, -1)
+        img = cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (0, 0), 0.8)
+        cv2.imwrite(str(folder / f"tex{k}.jpg"), img)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def pairs(texture_dir) -> list[SyntheticPair]:
+    # One pair of each scene kind.
+    return [generate_pair(11, texture_dir, kind=k) for k in ("room", "boxes", "floating")]
+
+
+def _sampson(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    h0 = np.concatenate([x0, np.ones((len(x0), 1))], axis=1)
+    h1 = np.concatenate([x1, np.ones((len(x1), 1))], axis=1)
+    Fx0 = h0 @ F.T
+    Ftx1 = h1 @ F
+    num = np.sum(h1 * Fx0, axis=1)
+    return np.abs(num) / np.sqrt(Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2)
+
+
+def _features(image: np.ndarray, n: int = 1024):
+    from impcli.features import get_extractor
+    from impcli.io.images import load_image
+
+    return get_extractor("rootsift", max_keypoints=n).extract(load_image(image, resize=None))
+
+
+def test_same_seed_same_pair(texture_dir):
+    a = generate_pair(5, texture_dir, size=(320, 240))
+    b = generate_pair(5, texture_dir, size=(320, 240))
+    assert a.image0.shape == (240, 320, 3) and a.image0.dtype == np.uint8
+    assert np.array_equal(a.image0, b.image0) and np.array_equal(a.image1, b.image1)
+    assert np.array_equal(a.depth0, b.depth0) and np.array_equal(a.depth1, b.depth1)
+    assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+    c = generate_pair(6, texture_dir, size=(320, 240))
+    assert not np.array_equal(a.image0, c.image0)
+
+
+def test_pose_and_intrinsics_are_plausible(pairs):
+    for p in pairs:
+        assert np.allclose(p.R @ p.R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(p.R), 1.0)
+        angle = np.degrees(np.arccos(np.clip((np.trace(p.R) - 1) / 2, -1, 1)))
+        assert angle <= 45.0 + 1e-6
+        assert np.linalg.norm(p.t) > 0
+        for K in (p.K0, p.K1):
+            assert 0.7 * 640 - 1e-6 <= K[0, 0] <= 1.5 * 640 + 1e-6
+        assert (p.depth0 > 0).mean() > 0.95 and (p.depth1 > 0).mean() > 0.95
+
+
+def _reproject_pixels(p: SyntheticPair, step: int = 7):
+    """Pixels of view 0 on smooth depth, their projections into view 1 and projected depths."""
+    h, w = p.depth0.shape
+    ys, xs = np.mgrid[3 : h - 3 : step, 3 : w - 3 : step]
+    x0 = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    z0, ok0 = interpolate_depth(p.depth0, x0)
+    x0, z0 = x0[ok0], z0[ok0]
+    X0 = np.concatenate([x0, np.ones((len(x0), 1))], axis=1) @ np.linalg.inv(p.K0).T * z0[:, None]
+    X1 = X0 @ p.R.T + p.t
+    proj = X1 @ p.K1.T
+    x1 = proj[:, :2] / proj[:, 2:3]
+    z1_seen, ok1 = interpolate_depth(p.depth1, x1)
+    keep = ok1 & (X1[:, 2] > 0)
+    return x0[keep], x1[keep], X1[keep, 2], z1_seen[keep]
+
+
+def test_depth_is_consistent_with_pose(pairs):
+    for p in pairs:
+        x0, x1, z1, seen = _reproject_pixels(p)
+        rel = (seen - z1) / z1
+        visible = np.abs(rel) < 0.01
+        assert visible.mean() > 0.3, p.scene_kind
+        # Anything not at the projected depth must be an occluder in front, never a surface
+        # behind the point (that would mean the renderer or the pose is wrong).
+        assert np.all(rel[~visible] < 0), p.scene_kind
+
+
+def test_fundamental_matrix_of_rendered_correspondences(pairs):
+    for p in pairs:
+        x0, x1, z1, seen = _reproject_pixels(p)
+        visible = np.abs(seen - z1) < 0.01 * z1
+        err = _sampson(p.F, x0[visible], x1[visible])
+        assert err.max() < 0.1, p.scene_kind
+        # E and F agree with each other and have rank two.
+        assert np.linalg.matrix_rank(p.F / np.abs(p.F).max(), tol=1e-8) == 2
+
+
+def test_ground_truth_matches_on_sift(pairs):
+    for p in pairs:
+        f0, f1 = _features(p.image0), _features(p.image1)
+        matches, un0, un1 = ground_truth_matches(f0.keypoints, f1.keypoints, p.depth0, p.depth1, p.K0, p.K1, p.R, p.t)
+        assert matches.dtype.kind == "i" and matches.shape[1] == 2
+        assert len(matches) >= 20, p.scene_kind
+        assert len(np.unique(matches[:, 0])) == len(matches) and len(np.unique(matches[:, 1])) == len(matches)
+        assert not un0[matches[:, 0]].any() and not un1[matches[:, 1]].any()
+        assert un0.shape == (len(f0),) and un1.shape == (len(f1),)
+        err = _sampson(p.F, f0.keypoints[matches[:, 0]].astype(np.float64), f1.keypoints[matches[:, 1]].astype(np.float64))
+        assert err.mean() < 1.0, p.scene_kind
+        assert (err < 3.0).mean() > 0.95, p.scene_kind
+        # With real parallax and occlusion some keypoints surely have no counterpart.
+        assert un0.sum() > 0 and un1.sum() > 0
+
+
+def test_identity_pair_matches_itself(pairs):
+    p = pairs[0]
+    f = _features(p.image0)
+    matches, un0, un1 = ground_truth_matches(f.keypoints, f.keypoints, p.depth0, p.depth0, p.K0, p.K0, np.eye(3), np.zeros(3))
+    self_matches = matches[matches[:, 0] == matches[:, 1]]
+    assert len(self_matches) == len(matches)
+    assert len(self_matches) >= 0.85 * len(f)
+    assert not un0.any() and not un1.any()
+
+
+def test_ground_truth_handles_empty_and_out_of_view():
+    depth = np.full((60, 80), 2.0, np.float32)
+    K = np.array([[60.0, 0, 39.5], [0, 60.0, 29.5], [0, 0, 1]])
+    m, u0, u1 = ground_truth_matches(np.zeros((0, 2)), np.array([[10.0, 10.0]]), depth, depth, K, K, np.eye(3), np.zeros(3))
+    assert m.shape == (0, 2) and u0.shape == (0,) and u1.shape == (1,)
+    # A shift of the camera by 10 m moves every point out of view: all unmatched.
+    k = np.array([[20.0, 20.0], [40.0, 30.0]])
+    m, u0, u1 = ground_truth_matches(k, k, depth, depth, K, K, np.eye(3), np.array([10.0, 0, 0]))
+    assert len(m) == 0 and u0.all() and u1.all()
+
+
+def test_cache_roundtrip_and_resume(tmp_path, texture_dir, capsys):
+    out = tmp_path / "cache"
+    paths = build_cache(out, 3, 3, max_keypoints=256, texture_dir=texture_dir, shard_size=2, progress=False)
+    assert [q.name for q in paths] == ["shard_000000003_00002.npz", "shard_000000005_00001.npz"]
+    stamp = [q.stat().st_mtime_ns for q in paths]
+    build_cache(out, 3, 3, max_keypoints=256, texture_dir=texture_dir, shard_size=2, progress=False)
+    assert [q.stat().st_mtime_ns for q in paths] == stamp  # resumed: nothing rebuilt
+    with np.load(paths[0]) as z:
+        assert z["descriptors0"].dtype == np.float16 and z["matches"].dtype == np.int16
+        assert z["keypoints0"].dtype == np.float32 and z["offsets0"].shape == (3,)
+    data = load_cache(out)
+    assert len(data) == 3 and data.seeds == [3, 4, 5]
+    item = data[1]
+    n0, n1 = len(item["keypoints0"]), len(item["keypoints1"])
+    assert 0 < n0 <= 256 and item["descriptors0"].shape == (n0, 128) and item["descriptors0"].dtype == np.float32
+    assert item["unmatched1"].shape == (n1,) and item["K0"].shape == (3, 3) and item["t"].shape == (3,)
+    if len(item["matches"]):
+        assert item["matches"][:, 0].max() < n0 and item["matches"][:, 1].max() < n1
+    with pytest.raises(ValueError):  # a different spec must not be mixed into the same folder
+        build_cache(out, 3, 3, max_keypoints=512, texture_dir=texture_dir, shard_size=2, progress=False)
+
+
+def test_cache_refresh_sees_new_shards(tmp_path, texture_dir):
+    out = tmp_path / "growing"
+    build_cache(out, 0, 1, max_keypoints=128, texture_dir=texture_dir, shard_size=1, progress=False)
+    data = load_cache(out)
+    assert len(data) == 1
+    build_cache(out, 0, 2, max_keypoints=128, texture_dir=texture_dir, shard_size=1, progress=False)
+    assert data.refresh() == 1 and len(data) == 2 and data.seeds == [0, 1]
