@@ -1,0 +1,86 @@
+"""`imp eval SETDIR [SETDIR...]`: accuracy of IMP, EIMP and the baselines on sets with ground truth."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from .. import ImpError
+
+
+@click.command("eval")
+@click.argument("set_dirs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "--methods",
+    default="imp,eimp,mnn,nnrt",
+    show_default=True,
+    help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test); options after "
+    "colons, e.g. imp:early_stop=false or nnrt:ratio=0.9.",
+)
+@click.option("--max-keypoints", default=2048, show_default=True, type=click.IntRange(min=1))
+@click.option("--resize", default=1024, show_default=True, type=click.IntRange(min=0),
+              help="Long image side for extraction; 0 keeps the original size.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or auto.")
+@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Matcher weights (default: the usual search for imp_rootsift.pt).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write summaries and per-pair records here.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def eval_command(
+    set_dirs: tuple[Path, ...],
+    methods: str,
+    max_keypoints: int,
+    resize: int,
+    device: str,
+    weights: Path | None,
+    json_path: Path | None,
+    quiet: bool,
+) -> None:
+    """Evaluate matchers on SETDIR folders, each holding images and a pairs.txt with ground truth.
+
+    Prints one table per set: pose AUC at 5/10/20 degrees (homography sets: corner-error AUC
+    at 3/5/10 px), precision, matching score, mean blocks run and median time per pair.
+    """
+    # Imported here so that `imp --help` does not pay for torch and OpenCV.
+    from rich.console import Console
+
+    from ..evaluation.evaluate import evaluate
+    from ..evaluation.report import print_report, write_json
+
+    # Piped output (logs, CI) would otherwise be cut at 80 columns.
+    console = Console() if sys.stdout.isatty() else Console(width=160)
+    options = dict(methods=methods, max_keypoints=max_keypoints, resize=resize or None,
+                   device=device, weights=weights)
+    try:
+        report = _run(evaluate, list(set_dirs), options, console, quiet)
+        if json_path is not None:
+            write_json(report, json_path)
+    except ImpError as exc:
+        raise click.ClickException(str(exc)) from None
+    print_report(report, console)
+    if json_path is not None and not quiet:
+        console.print(f"wrote {json_path}")
+
+
+def _run(evaluate: Callable[..., Any], set_dirs: list[Path], options: dict[str, Any], console: Any,
+         quiet: bool) -> Any:
+    """evaluate(), with a progress bar over the pairs of each set unless quiet."""
+    if quiet:
+        return evaluate(set_dirs, **options)
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=True) as bar:
+        current: dict[str, Any] = {}
+
+        def progress(name: str, done: int, total: int) -> None:
+            if done == 0:  # a new set starts
+                current["task"] = bar.add_task(name, total=total)
+            bar.update(current["task"], completed=done)
+
+        return evaluate(set_dirs, progress=progress, **options)
