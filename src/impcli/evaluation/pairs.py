@@ -85,12 +85,13 @@ def _rotation(field: str, label: str, where: str) -> int:
     except ValueError:
         raise ImpError(f"{where}: {label} must be an integer, got {field!r}") from None
     if value != 0:
-        # SuperGlue rotates the raw pixel array by rot x 90 degrees and adjusts K and T to
-        # compensate for EXIF orientation. Our loader already applies EXIF, so the same
-        # numbers would rotate such images twice; only the caller knows which holds.
+        # SuperGlue turns the image upright by rot x 90 degrees before matching and rotates
+        # K and T_0to1 to that frame, so its scores are those of upright images. We match
+        # images as stored; accepting the column silently would report numbers under a
+        # different protocol than the file asks for.
         raise ImpError(
-            f"{where}: {label} = {field} is not supported (only 0): rotate the images and "
-            "adjust K and T_0to1 beforehand"
+            f"{where}: {label} = {field} is not supported (only 0): impcli evaluates images "
+            "as stored; rotate them upright and rotate K and T_0to1 to match beforehand"
         )
     return 0
 
