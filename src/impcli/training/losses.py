@@ -100,7 +100,7 @@ def total_loss(
             gt = batch["gt_matches"][b]
             l_m = assignment_nll(log_p[b], gt, batch["unmatched0"][b], batch["unmatched1"][b])
             loss = weights.assignment * l_m
-            log["assignment"] += float(l_m)
+            log["assignment"] += l_m.item()
             if weights.use_pose:
                 terms = pose_consistency(
                     log_p[b],
@@ -114,8 +114,8 @@ def total_loss(
                 if terms is not None:
                     l_p, l_g = terms
                     loss = loss + weights.pose * l_p + weights.epipolar * l_g
-                    log["pose"] += float(l_p)
-                    log["epipolar"] += float(l_g)
+                    log["pose"] += l_p.item()
+                    log["epipolar"] += l_g.item()
                     log["pose_terms"] += 1
             losses.append(loss)
     count = len(outputs) * num_pairs

@@ -12,7 +12,7 @@ def sample_keypoints(
     pair: dict[str, np.ndarray], num_keypoints: int, rng: np.random.Generator, min_matches: int = 32,
     max_matches: int = 256,
 ) -> dict[str, np.ndarray] | None:
-    """Pick `num_keypoints` per image, keeping between min_matches and max_matches GT matches.
+    """`pair` as `impcli.datasets.cache.CachedPairs` gives it. Pick `num_keypoints` per image, keeping between min_matches and max_matches GT matches.
 
     The authors sample 32..512 inliers of 1024 points: pairs with many inliers help convergence,
     pairs with few teach hard cases. Returns None when the pair has too few keypoints.
@@ -20,10 +20,12 @@ def sample_keypoints(
     n0, n1 = len(pair["keypoints0"]), len(pair["keypoints1"])
     if n0 < num_keypoints or n1 < num_keypoints:
         return None
-    gt = pair["gt_matches"].astype(np.int64)
-    available = len(gt)
-    hi = min(available, max_matches, num_keypoints)
-    lo = min(min_matches, hi)
+    gt = pair["matches"].astype(np.int64)
+    available = len(gt)  # GT matches are one-to-one
+    # Enough non-matched keypoints must remain to fill each image up to num_keypoints.
+    need = max(0, num_keypoints - (n0 - available), num_keypoints - (n1 - available))
+    hi = min(available, num_keypoints, max(max_matches, need))
+    lo = min(max(min_matches, need), hi)
     k = int(rng.integers(lo, hi + 1)) if hi > 0 else 0
     keep_gt = gt[rng.permutation(available)[:k]]
 
@@ -34,8 +36,6 @@ def sample_keypoints(
         index = np.concatenate([chosen, fill])
         return index[rng.permutation(len(index))]
 
-    if n0 - len(np.unique(gt[:, 0])) < num_keypoints - k or n1 - len(np.unique(gt[:, 1])) < num_keypoints - k:
-        return None
     index0 = pick(n0, keep_gt[:, 0], gt[:, 0])
     index1 = pick(n1, keep_gt[:, 1], gt[:, 1])
 
@@ -55,8 +55,8 @@ def sample_keypoints(
         "scores1": pair["scores1"][index1].astype(np.float32),
         "descriptors0": pair["descriptors0"][index0].astype(np.float32),
         "descriptors1": pair["descriptors1"][index1].astype(np.float32),
-        "size0": np.asarray(pair["size0"], np.float32),
-        "size1": np.asarray(pair["size1"], np.float32),
+        "size0": np.asarray(pair["image_size0"], np.float32),
+        "size1": np.asarray(pair["image_size1"], np.float32),
         "gt_matches": matches.astype(np.int64),
         "unmatched0": unmatched0.astype(bool),
         "unmatched1": unmatched1.astype(bool),

@@ -29,6 +29,7 @@ class TrainConfig:
     steps: int = 6000
     batch_size: int = 4
     num_keypoints: int = 512
+    min_keypoints: int = 128  # pairs with fewer keypoints in an image are not used
     lr: float = 3e-4
     warmup_steps: int = 200
     decay_start: float = 0.7  # fraction of steps after which the rate decays to lr * final_lr_ratio
@@ -40,6 +41,7 @@ class TrainConfig:
     checkpoint_every: int = 100
     val_every: int = 500
     val_pairs: int = 100
+    reload_every: int = 200  # re-list the training cache: it may still be growing
     loss: LossWeights = field(default_factory=LossWeights)
     model: IMPConfig = field(default_factory=IMPConfig)
 
@@ -82,12 +84,15 @@ class Trainer:
     """Owns the model, optimizer and data; `run` trains until cfg.steps, resuming if it can."""
 
     def __init__(self, cfg: TrainConfig, train_pairs, val_pairs=None, log: Callable[[str], None] = print):
+        """train_pairs: a sequence of cached pairs, or a callable returning one (called again
+        every cfg.reload_every steps, so training can start while the cache is being built)."""
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.train_pairs = train_pairs
+        self._train_source = train_pairs
+        self.train_pairs = train_pairs() if callable(train_pairs) else train_pairs
         self.val_pairs = val_pairs
         self.log = log
         self.out = Path(cfg.out_dir)
@@ -123,7 +128,7 @@ class Trainer:
                 "step": self.step,
                 "rng": self.rng.bit_generator.state,
                 "torch_rng": torch.get_rng_state(),
-                "config": _config_dict(self.cfg),
+                "config": config_dict(self.cfg),
             },
             tmp,
         )
@@ -131,13 +136,17 @@ class Trainer:
 
     # -- data --------------------------------------------------------------------------------
     def _batch(self, pairs, rng: np.random.Generator) -> dict:
-        samples = []
-        while len(samples) < self.cfg.batch_size:
+        """batch_size pairs with the same number of keypoints: num_keypoints, or fewer when a
+        chosen pair has fewer (low-texture scenes matter, indoor scenes look like them)."""
+        chosen = []
+        while len(chosen) < self.cfg.batch_size:
             pair = pairs[int(rng.integers(len(pairs)))]
-            sample = sample_keypoints(pair, self.cfg.num_keypoints, rng)
-            if sample is not None and len(sample["gt_matches"]) >= 8:
-                samples.append(sample)
-        return collate(samples, self.device)
+            n = min(len(pair["keypoints0"]), len(pair["keypoints1"]))
+            if n >= self.cfg.min_keypoints and len(pair["matches"]) >= 16:
+                chosen.append(pair)
+        size = min(self.cfg.num_keypoints, *(min(len(p["keypoints0"]), len(p["keypoints1"])) for p in chosen))
+        samples = [sample_keypoints(p, size, rng) for p in chosen]
+        return collate([s for s in samples if s is not None], self.device)
 
     def _forward(self, batch: dict) -> list[torch.Tensor]:
         if self.device.type == "cuda":
@@ -150,6 +159,8 @@ class Trainer:
         self.model.train()
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.cfg, self.step)
+        if callable(self._train_source) and self.step % self.cfg.reload_every == 0:
+            self.train_pairs = self._train_source()
         batch = self._batch(self.train_pairs, self.rng)
         outputs = self._forward(batch)
         loss, parts = total_loss(outputs, batch, self.cfg.loss, self.cfg.model.match_threshold)
@@ -159,7 +170,7 @@ class Trainer:
         if torch.isfinite(grad_norm):
             self.optimizer.step()
         self.step += 1
-        return {"loss": float(loss), "grad_norm": float(grad_norm), **parts}
+        return {"loss": loss.item(), "grad_norm": grad_norm.item(), **parts}
 
     @torch.no_grad()
     def validate(self) -> dict[str, list[float]]:
@@ -168,15 +179,13 @@ class Trainer:
         rng = np.random.default_rng(12345)  # the same samples every time
         n = min(self.cfg.val_pairs, len(self.val_pairs))
         correct = predicted = total = 0
-        for start in range(0, n, self.cfg.batch_size):
-            samples = []
-            for i in range(start, min(n, start + self.cfg.batch_size)):
-                s = sample_keypoints(self.val_pairs[i], self.cfg.num_keypoints, rng)
-                if s is not None:
-                    samples.append(s)
-            if not samples:
+        for i in range(n):  # one pair at a time: their keypoint counts differ
+            pair = self.val_pairs[i]
+            size = min(self.cfg.num_keypoints, len(pair["keypoints0"]), len(pair["keypoints1"]))
+            sample = sample_keypoints(pair, size, rng) if size >= self.cfg.min_keypoints else None
+            if sample is None:
                 continue
-            batch = collate(samples, self.device)
+            batch = collate([sample], self.device)
             c, p, t = block_precision_recall(self._forward(batch), batch, self.cfg.model.match_threshold)
             correct, predicted, total = correct + c, predicted + p, total + t
         precision = (np.asarray(correct) / np.maximum(predicted, 1)).tolist()
@@ -214,11 +223,11 @@ class Trainer:
         return self.out / "model.pt"
 
     def export(self, path: Path) -> None:
-        meta = {"train_config": _config_dict(self.cfg), "step": self.step}
+        meta = {"train_config": config_dict(self.cfg), "step": self.step}
         save_model(self.model, path, meta)
 
 
-def _config_dict(cfg: TrainConfig) -> dict:
+def config_dict(cfg: TrainConfig) -> dict:
     d = asdict(cfg)
     d["model"] = cfg.model.to_dict()
     return d

@@ -1,0 +1,57 @@
+"""`imp train`: train the matcher from scratch on synthetic scenes (or a cache you built)."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command("train")
+@click.option("--data", "train_dir", required=True, type=click.Path(file_okay=False),
+              help="Training cache folder (built with --generate, or by `python -m impcli.datasets.cache`).")
+@click.option("--val", "val_dir", type=click.Path(file_okay=False), default=None,
+              help="Validation cache folder: precision / recall per block are logged.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Run folder: checkpoint.pt (resumable), model.pt (weights), log.jsonl.")
+@click.option("--generate", type=int, default=0, show_default=True,
+              help="Build this many synthetic training pairs into --data first (existing shards are kept).")
+@click.option("--generate-val", type=int, default=0, show_default=True,
+              help="Build this many validation pairs into --val first.")
+@click.option("--textures", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Folder of photographs used as textures (default ../shared/data/textures).")
+@click.option("--workers", type=int, default=1, show_default=True, help="Processes for building data.")
+@click.option("--features", type=click.Choice(["rootsift"]), default="rootsift", show_default=True,
+              help="Feature type the matcher is trained for.")
+@click.option("--steps", type=int, default=6000, show_default=True)
+@click.option("--batch-size", type=int, default=4, show_default=True)
+@click.option("--keypoints", "num_keypoints", type=int, default=512, show_default=True,
+              help="Keypoints per image in a training sample.")
+@click.option("--blocks", "num_blocks", type=int, default=6, show_default=True, help="Iterative blocks T.")
+@click.option("--lr", type=float, default=3e-4, show_default=True)
+@click.option("--no-pose-loss", is_flag=True, help="Assignment loss only (the ablation).")
+@click.option("--device", default="auto", show_default=True, help="cpu, cuda or auto.")
+@click.option("--threads", type=int, default=None, help="CPU threads for torch.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--val-every", type=int, default=500, show_default=True)
+def train_command(train_dir, val_dir, out_dir, generate, generate_val, textures, workers, features, steps,
+                  batch_size, num_keypoints, num_blocks, lr, no_pose_loss, device, threads, seed, val_every):
+    """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
+
+    \b
+    Example (build 4000 synthetic pairs, then train):
+      imp train --data cache/train --val cache/val --generate 4000 --generate-val 200 --out runs/imp
+    The weights to ship are OUT/model.pt (copy to weights/imp_rootsift.pt).
+    """
+    from ..models.imp import IMPConfig
+    from ..training.losses import LossWeights
+    from ..training.run import run_training
+    from ..training.trainer import TrainConfig
+
+    cfg = TrainConfig(
+        train_dir=train_dir, val_dir=val_dir, out_dir=out_dir, steps=steps, batch_size=batch_size,
+        num_keypoints=num_keypoints, lr=lr, seed=seed, device=device, threads=threads, val_every=val_every,
+        loss=LossWeights(use_pose=not no_pose_loss),
+        model=IMPConfig(features=features, num_blocks=num_blocks),
+    )
+    path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,
+                        log=lambda line: click.echo(line, err=True))
+    click.echo(f"weights: {path}")

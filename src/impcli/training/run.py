@@ -1,0 +1,50 @@
+"""Run a training job: data (built if asked), trainer, final weights. Used by `imp train`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+from .. import ImpError
+from .trainer import Trainer, TrainConfig, config_dict
+
+
+def _open_cache(path: str):
+    from ..datasets.cache import load_cache
+
+    try:
+        return load_cache(path)
+    except FileNotFoundError as exc:
+        raise ImpError(str(exc)) from None
+
+
+def run_training(
+    cfg: TrainConfig,
+    generate: int = 0,
+    generate_val: int = 0,
+    workers: int = 1,
+    texture_dir: str | None = None,
+    log: Callable[[str], None] = print,
+) -> Path:
+    """Train until cfg.steps (resuming from cfg.out_dir), return the path of the final weights.
+
+    generate / generate_val: synthetic pairs to build into cfg.train_dir / cfg.val_dir first
+    (shards that exist are kept, so an interrupted build resumes).
+    """
+    from ..datasets.cache import build_cache
+
+    if generate:
+        log(f"building {generate} synthetic training pairs in {cfg.train_dir}")
+        build_cache(cfg.train_dir, 0, generate, workers=workers, texture_dir=texture_dir)
+    if generate_val and cfg.val_dir:
+        # Seeds far from the training range: the validation scenes are never trained on.
+        build_cache(cfg.val_dir, 1_000_000, generate_val, workers=workers, texture_dir=texture_dir)
+    val = _open_cache(cfg.val_dir) if cfg.val_dir else None
+    _open_cache(cfg.train_dir)  # fail early and clearly when there is no data
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train_config.json").write_text(json.dumps({"time": time.time(), **config_dict(cfg)}, indent=1))
+    trainer = Trainer(cfg, lambda: _open_cache(cfg.train_dir), val, log=log)
+    return trainer.run()
