@@ -1,0 +1,39 @@
+"""Shared fixtures. Trained weights do not exist in the test environment, so CLI tests use a
+small, seeded, randomly initialised IMP network saved like real weights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).parent / "data"
+
+#: Options that keep one CLI match to about a second on a CPU.
+FAST_OPTIONS = ["--max-keypoints", "256", "--resize", "320", "--threads", "1"]
+
+
+@pytest.fixture(scope="session")
+def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """imp_rootsift.pt holding a seeded random 3-block IMP network."""
+    import torch
+
+    from impcli.models.imp import IMP, IMPConfig, save_model
+
+    path = tmp_path_factory.mktemp("weights") / "imp_rootsift.pt"
+    torch.manual_seed(0)
+    save_model(IMP(IMPConfig(num_blocks=3)), path)
+    return path
+
+
+@pytest.fixture()
+def weights_env(random_weights: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """$IMPCLI_MATCHER_WEIGHTS pointing at the random weights (for commands run without --weights)."""
+    monkeypatch.setenv("IMPCLI_MATCHER_WEIGHTS", str(random_weights))
+    return random_weights
+
+
+@pytest.fixture(scope="session")
+def herzjesu() -> tuple[Path, Path]:
+    """Two 640x427 views of the Herz-Jesu facade (Strecha), with pairs_with_gt.txt beside them."""
+    return DATA / "herzjesu_0.jpg", DATA / "herzjesu_1.jpg"
