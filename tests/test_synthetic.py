@@ -14,26 +14,6 @@ from impcli.datasets.synthetic import SyntheticPair, generate_pair
 
 
 @pytest.fixture(scope="module")
-def texture_dir(tmp_path_factory) -> Path:
-    """A few textured photographs drawn here, so the tests need no data folder."""
-    folder = tmp_path_factory.mktemp("textures")
-    rng = np.random.default_rng(7)
-    for k in range(5):
-        h, w = 240, 320
-        img = cv2.resize(rng.uniform(0, 255, (12, 16, 3)), (w, h), interpolation=cv2.INTER_CUBIC)
-        for _ in range(60):
-            colour = [int(c) for c in rng.integers(0, 256, 3)]
-            centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-            if rng.random() < 0.5:
-                cv2.circle(img, centre, int(rng.integers(3, 25)), colour, -1)
-            else:
-                cv2.rectangle(img, centre, (centre[0] + int(rng.integers(4, 40)), centre[1] + int(rng.integers(4, 40))), colour, -1)
-        img = cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (0, 0), 0.8)
-        cv2.imwrite(str(folder / f"tex{k}.jpg"), img)
-    return folder
-
-
-@pytest.fixture(scope="module")
 def pairs(texture_dir) -> list[SyntheticPair]:
     # One pair of each scene kind.
     return [generate_pair(11, texture_dir, kind=k) for k in ("room", "boxes", "floating")]

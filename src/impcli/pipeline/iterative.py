@@ -103,12 +103,17 @@ def run_loop(
         start = time.perf_counter()
         entry = {"block": t + 1, "keypoints0": int(len(keep0)), "keypoints1": int(len(keep1))}
         x0, x1, attention = model.block(t, x0, x1)
+        is_last = t == num_blocks - 1
+        if not (pooling or is_last or t + 1 >= opts.first_pose_block):
+            # Nothing reads this block's matches: IMP skips its Sinkhorn (half a block's time).
+            entry["time_s"] = time.perf_counter() - start
+            trace.append(entry)
+            continue
         log_p = model.assign(t, x0, x1)
         matches0, mscores = mutual_matches(log_p, theta_m)
         pairs, scores = _pairs(matches0, mscores)
         entry["matches"] = int(len(pairs))
 
-        is_last = t == num_blocks - 1
         wants_pose = (t + 1 >= opts.first_pose_block) or (pooling and not is_last)
         estimate = None
         if wants_pose:

@@ -84,7 +84,9 @@ class MatchResult:
         """Inverse of to_dict (used by `imp viz` and tests)."""
 
         def arr(x, dtype, shape):
-            return np.zeros(shape, dtype) if x is None or len(x) == 0 else np.asarray(x, dtype).reshape(shape)
+            if x is None or len(x) == 0:
+                return np.zeros(tuple(0 if n == -1 else n for n in shape), dtype)
+            return np.asarray(x, dtype).reshape(shape)
 
         def opt(x):
             return None if x is None else np.asarray(x, np.float64)

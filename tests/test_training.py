@@ -1,0 +1,155 @@
+"""Training: keypoint sampling, losses, and a resumable trainer on a tiny synthetic cache."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from impcli.datasets.cache import build_cache, load_cache
+from impcli.geometry.epipolar import essential_from_pose, fundamental_from_essential
+from impcli.models.imp import IMPConfig, load_model
+from impcli.models.sinkhorn import log_optimal_transport
+from impcli.training.losses import LossWeights, assignment_nll, pose_consistency
+from impcli.training.sampling import sample_keypoints
+from impcli.training.trainer import TrainConfig, Trainer, learning_rate
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory, texture_dir):
+    root = tmp_path_factory.mktemp("cache")
+    textures = texture_dir
+    build_cache(root / "train", 0, 4, texture_dir=textures, shard_size=2, progress=False, max_keypoints=384)
+    build_cache(root / "val", 1_000_000, 2, texture_dir=textures, shard_size=2, progress=False, max_keypoints=384)
+    return root
+
+
+def fake_pair(n0=300, n1=280, matches=120, seed=0) -> dict:
+    rng = np.random.default_rng(seed)
+    gt = np.stack([rng.permutation(n0)[:matches], rng.permutation(n1)[:matches]], 1)
+    un0 = np.ones(n0, bool)
+    un0[gt[:, 0]] = False
+    un1 = np.ones(n1, bool)
+    un1[gt[:, 1]] = False
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    return {
+        "keypoints0": rng.uniform(0, 600, (n0, 2)).astype(np.float32),
+        "keypoints1": rng.uniform(0, 600, (n1, 2)).astype(np.float32),
+        "scores0": rng.random(n0).astype(np.float32), "scores1": rng.random(n1).astype(np.float32),
+        "descriptors0": rng.random((n0, 128)).astype(np.float32),
+        "descriptors1": rng.random((n1, 128)).astype(np.float32),
+        "unmatched0": un0, "unmatched1": un1, "matches": gt,
+        "image_size0": np.array([640, 480]), "image_size1": np.array([640, 480]),
+        "K0": K, "K1": K, "R": np.eye(3), "t": np.array([1.0, 0.0, 0.0]),
+    }
+
+
+def test_sampling_keeps_ground_truth_consistent() -> None:
+    pair = fake_pair()
+    rng = np.random.default_rng(0)
+    counts = []
+    for _ in range(20):
+        s = sample_keypoints(pair, 200, rng)
+        assert s["keypoints0"].shape == (200, 2) and s["keypoints1"].shape == (200, 2)
+        gt = s["gt_matches"]
+        counts.append(len(gt))
+        # A sampled GT match joins the same original keypoints as before sampling.
+        orig0 = {tuple(p) for p in pair["keypoints0"][pair["matches"][:, 0]]}
+        assert all(tuple(p) in orig0 for p in s["keypoints0"][gt[:, 0]])
+        lookup = {tuple(a): tuple(b) for a, b in zip(pair["keypoints0"][pair["matches"][:, 0]],
+                                                     pair["keypoints1"][pair["matches"][:, 1]])}
+        for i, j in gt:
+            assert lookup[tuple(s["keypoints0"][i])] == tuple(s["keypoints1"][j])
+        assert not s["unmatched0"][gt[:, 0]].any() and not s["unmatched1"][gt[:, 1]].any()
+    assert min(counts) >= 32 and max(counts) <= 120 and len(set(counts)) > 5  # varied inlier counts
+    assert sample_keypoints(pair, 400, rng) is None  # more than the pair has
+
+
+def test_sampling_all_keypoints_keeps_every_match() -> None:
+    pair = fake_pair(n0=200, n1=200, matches=150)
+    s = sample_keypoints(pair, 200, np.random.default_rng(1))
+    assert len(s["gt_matches"]) == 150
+
+
+def test_assignment_loss_prefers_the_right_assignment() -> None:
+    gt = torch.tensor([[0, 0], [1, 1]])
+    un0 = torch.tensor([False, False, True])
+    un1 = torch.tensor([False, False, True])
+    good = torch.full((3, 3), -5.0)
+    good[0, 0] = good[1, 1] = 5.0
+    bad = torch.full((3, 3), -5.0)
+    bad[0, 1] = bad[1, 0] = 5.0
+    dustbin = torch.tensor(0.0)
+    l_good = assignment_nll(log_optimal_transport(good[None], dustbin, 50)[0], gt, un0, un1)
+    l_bad = assignment_nll(log_optimal_transport(bad[None], dustbin, 50)[0], gt, un0, un1)
+    assert l_good < l_bad
+
+
+def test_pose_consistency_is_small_for_correct_matches_and_has_gradients() -> None:
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(-2, 2, (60, 2)), rng.uniform(4, 8, 60)]
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    R = np.eye(3)
+    t = np.array([0.5, 0.1, 0.0])
+    x0 = (X / X[:, 2:]) @ K.T
+    X1 = X @ R.T + t
+    x1 = (X1 / X1[:, 2:]) @ K.T
+    F_gt = torch.tensor(fundamental_from_essential(essential_from_pose(R, t), K, K), dtype=torch.float64)
+    k0, k1 = torch.tensor(x0[:, :2]), torch.tensor(x1[:, :2])
+    scores = torch.full((1, 60, 60), -10.0, dtype=torch.float64)
+    scores[0, torch.arange(60), torch.arange(60)] = 10.0
+    scores.requires_grad_(True)
+    log_p = log_optimal_transport(scores, torch.tensor(0.0, dtype=torch.float64), 20)[0]
+    gt = torch.stack([torch.arange(60), torch.arange(60)], 1)
+    l_pose, l_epi = pose_consistency(log_p, k0, k1, gt, F_gt, threshold=0.2, max_px=10.0)
+    assert l_pose.item() < 1e-3 and l_epi.item() < 1e-3
+    (l_pose + l_epi).backward()
+    assert scores.grad is not None and torch.isfinite(scores.grad).all()
+
+    # Shuffled partners: the same terms become large.
+    wrong = torch.full((1, 60, 60), -10.0, dtype=torch.float64)
+    wrong[0, torch.arange(60), torch.roll(torch.arange(60), 7)] = 10.0
+    log_w = log_optimal_transport(wrong, torch.tensor(0.0, dtype=torch.float64), 20)[0]
+    w_pose, w_epi = pose_consistency(log_w, k0, k1, gt, F_gt, threshold=0.2, max_px=10.0)
+    assert float(w_epi) > 0.3
+
+
+def test_learning_rate_schedule() -> None:
+    cfg = TrainConfig(train_dir="x", out_dir="y", steps=1000, lr=1e-3, warmup_steps=100, decay_start=0.5)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-5)
+    assert learning_rate(cfg, 300) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 999) == pytest.approx(1e-4, rel=0.01)
+
+
+def small_config(root, out, steps) -> TrainConfig:
+    return TrainConfig(
+        train_dir=str(root / "train"), val_dir=str(root / "val"), out_dir=str(out), steps=steps, batch_size=1,
+        num_keypoints=128, min_keypoints=64, checkpoint_every=2, val_every=2, val_pairs=2, threads=1,
+        warmup_steps=1, model=IMPConfig(num_blocks=2), loss=LossWeights(use_pose=True),
+    )
+
+
+def test_trainer_resumes_exactly(tiny_cache, tmp_path) -> None:
+    pairs, val = load_cache(tiny_cache / "train"), load_cache(tiny_cache / "val")
+    straight = Trainer(small_config(tiny_cache, tmp_path / "a", 4), pairs, val, log=lambda s: None)
+    straight.run()
+
+    first = Trainer(small_config(tiny_cache, tmp_path / "b", 2), pairs, val, log=lambda s: None)
+    first.run()
+    resumed = Trainer(small_config(tiny_cache, tmp_path / "b", 4), pairs, val, log=lambda s: None)
+    assert resumed.step == 2
+    resumed.run()
+    for (k, a), (_, b) in zip(straight.model.state_dict().items(), resumed.model.state_dict().items()):
+        assert torch.allclose(a, b, atol=1e-6), k
+
+    model = load_model(tmp_path / "b" / "model.pt")
+    assert model.config.num_blocks == 2
+    records = [json.loads(line) for line in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    vals = [r["val"] for r in records if "val" in r]
+    assert vals and len(vals[-1]["precision"]) == 2 and len(vals[-1]["recall"]) == 2
+    # Training changed the network.
+    assert any(not torch.equal(p, q) for p, q in zip(model.state_dict().values(),
+                                                       Trainer(small_config(tiny_cache, tmp_path / "c", 1), pairs)
+                                                       .model.state_dict().values()))
