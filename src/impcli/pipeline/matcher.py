@@ -85,6 +85,9 @@ class Matcher:
         )
         if threads:
             torch.set_num_threads(int(threads))
+        # Trained assignments are sharp: their tails underflow into denormal floats, which
+        # x86 CPUs compute 10-100x slower. Flushing them to zero changes no match.
+        torch.set_flush_denormal(True)
         self.device = resolve_device(device)
         if model is None:
             self.weights_path: Path | None = find_matcher_weights(features, weights)

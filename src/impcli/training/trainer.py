@@ -90,6 +90,9 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
+        # Sharp Sinkhorn assignments underflow into denormal floats, which x86 CPUs compute
+        # 10-100x slower; flushing them to zero changes no result that matters.
+        torch.set_flush_denormal(True)
         torch.manual_seed(cfg.seed)
         self._train_source = train_pairs
         self.train_pairs = train_pairs() if callable(train_pairs) else train_pairs
