@@ -11,6 +11,7 @@ import click
 
 from .. import __version__
 from .batch import batch
+from .bench import bench
 from .eval import eval_command
 from .info import info
 from .match import match
@@ -29,6 +30,7 @@ Examples:
   imp batch pairs.txt --images DIR --out OUT --colmap OUT/database.db
   imp eval SETDIR                                accuracy on pairs with ground truth
   imp train --data CACHE --out RUN --generate N  train the matcher on synthetic scenes
+  imp bench --threads 2                          matcher speed and memory, IMP vs EIMP
   imp info                                       versions, devices, weight files
 
 Run 'imp COMMAND --help' for the options of a command. Errors are one line on
@@ -47,4 +49,5 @@ cli.add_command(batch)
 cli.add_command(viz)
 cli.add_command(eval_command)
 cli.add_command(train_command)
+cli.add_command(bench)
 cli.add_command(info)

@@ -1,0 +1,61 @@
+"""`imp bench`: matcher speed and memory, IMP against EIMP, in one process."""
+
+from __future__ import annotations
+
+import click
+
+from .common import user_errors
+
+
+@click.command("bench")
+@click.argument("images", nargs=-1, type=click.Path(exists=True, dir_okay=False))
+@click.option("--keypoints", default="512,1024,2048,4096,8192", show_default=True,
+              help="Comma-separated keypoint counts per image.")
+@click.option("--modes", default="imp-all,imp,eimp", show_default=True,
+              help="imp-all (every block), imp (early stop), eimp (early stop + adaptive pooling).")
+@click.option("--runs", type=int, default=3, show_default=True, help="Timed runs after one warm-up (median).")
+@click.option("--threads", type=int, default=None, help="Threads for torch and OpenCV (default: all cores).")
+@click.option("--weights", type=click.Path(exists=True, dir_okay=False), default=None, help="Matcher weights.")
+@click.option("--upscale", type=float, default=1.5, show_default=True,
+              help="Enlarge the images first, so they give enough keypoints for the largest counts.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the numbers here.")
+@user_errors
+def bench(images, keypoints, modes, runs, threads, weights, upscale, json_out):
+    """Time the matcher alone (extraction is timed separately) on one image pair.
+
+    \b
+    Example:
+      imp bench --threads 2 --json bench.json        the bundled example pair
+      imp bench a.jpg b.jpg --keypoints 1024,2048 --runs 5
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    from .. import ImpError
+    from ..evaluation.benchmark import default_pair, run_benchmark
+    from ..io.results import write_json_atomic
+
+    if len(images) not in (0, 2):
+        raise ImpError("give two images, or none for the bundled example pair")
+    image0, image1 = images if images else default_pair()
+    try:
+        counts = [int(k) for k in keypoints.split(",") if k.strip()]
+    except ValueError:
+        raise ImpError(f"--keypoints must be comma-separated integers, not {keypoints!r}") from None
+    console = Console(stderr=True)
+    report = run_benchmark(image0, image1, counts, [m.strip() for m in modes.split(",") if m.strip()], runs=runs,
+                           threads=threads, weights=weights, upscale=upscale, progress=console.print)
+
+    table = Table(title=f"matcher time per pair, {report.threads} threads, {report.machine}")
+    for col in ("keypoints", "mode", "median time", "x imp-all", "blocks run", "kept in last block", "matches",
+                "peak RSS"):
+        table.add_column(col, justify="right")
+    for row in report.rows:
+        ratio = report.ratio(row.mode, row.keypoints)
+        table.add_row(str(row.keypoints), row.mode, f"{row.median_s:.3f} s", f"{ratio:.2f}" if ratio else "-",
+                      f"{row.blocks:.1f}", f"{row.kept_last_block[0]} / {row.kept_last_block[1]}", str(row.matches),
+                      f"{row.peak_rss_gb:.2f} GB")
+    Console().print(table)
+    click.echo(f"feature extraction: {report.extract_s:.3f} s per image ({report.image_size[0]}x{report.image_size[1]})")
+    if json_out:
+        write_json_atomic(json_out, report.to_dict())

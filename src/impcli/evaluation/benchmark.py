@@ -1,0 +1,182 @@
+"""Speed and memory of the matcher alone, IMP against EIMP, at growing keypoint counts.
+
+Everything runs in one process, on the same features: the pair's keypoints are extracted
+once (timed separately) at the largest count and the top-N by score are used for each N.
+Peak memory is the process's resident set size sampled while a configuration runs.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..features.base import Features
+
+#: name -> Matcher options. "imp-all" is the reference: every block, no early stop.
+MODES: dict[str, dict] = {
+    "imp-all": {"mode": "imp", "early_stop": False},
+    "imp": {"mode": "imp"},
+    "eimp": {"mode": "eimp"},
+}
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class PeakMemory:
+    """Samples the resident set size in a thread; `peak` is the largest value seen."""
+
+    def __init__(self, interval_s: float = 0.002):
+        self.interval = interval_s
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _rss_bytes())
+            time.sleep(self.interval)
+
+    def __enter__(self) -> "PeakMemory":
+        self.peak = _rss_bytes()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+
+@dataclass
+class BenchRow:
+    mode: str
+    keypoints: int
+    median_s: float
+    runs_s: list[float]
+    blocks: float  # blocks run (mean over runs)
+    peak_rss_gb: float
+    kept_last_block: tuple[int, int]  # keypoints in each image in the last block run
+    matches: int
+
+
+@dataclass
+class BenchReport:
+    threads: int
+    extract_s: float
+    image_size: tuple[int, int]
+    rows: list[BenchRow] = field(default_factory=list)
+    machine: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def ratio(self, mode: str, keypoints: int, reference: str = "imp-all") -> float | None:
+        a = next((r for r in self.rows if r.mode == mode and r.keypoints == keypoints), None)
+        b = next((r for r in self.rows if r.mode == reference and r.keypoints == keypoints), None)
+        return a.median_s / b.median_s if a and b and b.median_s > 0 else None
+
+
+def top_n(features: Features, n: int) -> Features:
+    """The n best-scoring keypoints (extractors return them sorted by score)."""
+    order = np.argsort(-features.scores, kind="stable")[:n]
+    return features.subset(np.sort(order))
+
+
+def machine_description() -> str:
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} logical CPUs"
+
+
+def run_benchmark(
+    image0,
+    image1,
+    keypoints: list[int],
+    modes: list[str],
+    runs: int = 3,
+    threads: int | None = None,
+    weights: str | os.PathLike | None = None,
+    upscale: float = 1.0,
+    progress: Callable[[str], None] | None = None,
+) -> BenchReport:
+    """Time Matcher.match_features per mode and keypoint count (median of `runs` after a warm-up)."""
+    import cv2
+    import torch
+
+    from ..io.images import load_image
+    from ..pipeline.matcher import Matcher
+
+    if threads:
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+    threads = torch.get_num_threads()
+    unknown = [m for m in modes if m not in MODES]
+    if unknown:
+        from .. import ImpError
+
+        raise ImpError(f"unknown benchmark modes {unknown}; known: {', '.join(MODES)}")
+
+    matchers = {m: Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads, **MODES[m])
+                for m in modes}
+    first = next(iter(matchers.values()))
+
+    def load(image):
+        loaded = load_image(image, resize=None)
+        if upscale != 1.0:
+            # More pixels, more keypoints: the largest counts need images over 1024 px.
+            gray = cv2.resize(loaded.gray, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+            loaded = type(loaded)(gray=gray, scale=(1.0, 1.0), original_size=(gray.shape[1], gray.shape[0]))
+        return loaded
+
+    start = time.perf_counter()
+    f0, f1 = first.extractor.extract(load(image0)), first.extractor.extract(load(image1))
+    report = BenchReport(threads=threads, extract_s=(time.perf_counter() - start) / 2,
+                         image_size=f0.image_size, machine=machine_description())
+    for n in keypoints:
+        a, b = top_n(f0, n), top_n(f1, n)
+        if min(len(a), len(b)) < n:
+            if progress:
+                progress(f"skipping {n} keypoints: the images give only {min(len(f0), len(f1))}")
+            continue
+        for mode in modes:
+            matcher = matchers[mode]
+            matcher.match_features(a, b)  # warm-up
+            times, blocks, result = [], [], None
+            with PeakMemory() as memory:
+                for _ in range(runs):
+                    result = matcher.match_features(a, b)
+                    times.append(result.timing["match_s"])
+                    blocks.append(len([it for it in result.iterations if "block" in it]))
+            last = [it for it in result.iterations if "block" in it][-1]
+            row = BenchRow(mode, n, statistics.median(times), times, float(np.mean(blocks)),
+                           memory.peak / 2**30, (last["keypoints0"], last["keypoints1"]), result.num_matches)
+            report.rows.append(row)
+            if progress:
+                progress(f"{mode:8s} {n:5d} kpts: {row.median_s:.3f} s, {row.blocks:.1f} blocks, "
+                         f"{row.peak_rss_gb:.2f} GB")
+    return report
+
+
+def default_pair() -> tuple[Path, Path]:
+    """The bundled example pair (Herz-Jesu, Strecha et al.)."""
+    from ..weights import weights_dir
+
+    root = weights_dir().parent / "examples"
+    return root / "herzjesu_0.jpg", root / "herzjesu_1.jpg"
