@@ -153,3 +153,29 @@ def test_trainer_resumes_exactly(tiny_cache, tmp_path) -> None:
     assert any(not torch.equal(p, q) for p, q in zip(model.state_dict().values(),
                                                        Trainer(small_config(tiny_cache, tmp_path / "c", 1), pairs)
                                                        .model.state_dict().values()))
+
+
+def test_imp_train_command_trains_and_resumes(tiny_cache, tmp_path) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    args = ["train", "--data", str(tiny_cache / "train"), "--val", str(tiny_cache / "val"), "--out",
+            str(tmp_path / "run"), "--steps", "2", "--batch-size", "1", "--keypoints", "128", "--blocks", "2",
+            "--threads", "1", "--val-every", "2"]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "run" / "model.pt").exists() and (tmp_path / "run" / "checkpoint.pt").exists()
+    again = CliRunner().invoke(cli, args[:-6] + ["--steps", "3"] + args[-6:])
+    assert again.exit_code == 0 and "resumed from" in again.output
+
+
+def test_imp_train_refuses_a_cache_of_other_features(tiny_cache, tmp_path) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["train", "--data", str(tiny_cache / "train"), "--out", str(tmp_path / "r"),
+                                      "--features", "superpoint", "--steps", "1"])
+    assert result.exit_code == 1
+    assert "rootsift features, not superpoint" in result.output and "Traceback" not in result.output

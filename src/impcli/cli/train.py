@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from .common import user_errors
+
 
 @click.command("train")
 @click.option("--data", "train_dir", required=True, type=click.Path(file_okay=False),
@@ -19,8 +21,10 @@ import click
 @click.option("--textures", type=click.Path(exists=True, file_okay=False), default=None,
               help="Folder of photographs used as textures (default ../shared/data/textures).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes for building data.")
-@click.option("--features", type=click.Choice(["rootsift"]), default="rootsift", show_default=True,
+@click.option("--features", type=click.Choice(["rootsift", "superpoint"]), default="rootsift", show_default=True,
               help="Feature type the matcher is trained for.")
+@click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Your superpoint_v1.pth, for --features superpoint.")
 @click.option("--steps", type=int, default=6000, show_default=True)
 @click.option("--batch-size", type=int, default=4, show_default=True)
 @click.option("--keypoints", "num_keypoints", type=int, default=512, show_default=True,
@@ -32,14 +36,17 @@ import click
 @click.option("--threads", type=int, default=None, help="CPU threads for torch.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--val-every", type=int, default=500, show_default=True)
-def train_command(train_dir, val_dir, out_dir, generate, generate_val, textures, workers, features, steps,
+@user_errors
+def train_command(train_dir, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
+                  steps,
                   batch_size, num_keypoints, num_blocks, lr, no_pose_loss, device, threads, seed, val_every):
     """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
 
     \b
     Example (build 4000 synthetic pairs, then train):
       imp train --data cache/train --val cache/val --generate 4000 --generate-val 200 --out runs/imp
-    The weights to ship are OUT/model.pt (copy to weights/imp_rootsift.pt).
+    The weights to ship are OUT/model.pt (copy to weights/imp_<features>.pt).
+    For SuperPoint, give your own superpoint_v1.pth with --feature-weights.
     """
     from ..models.imp import IMPConfig
     from ..training.losses import LossWeights
@@ -50,8 +57,8 @@ def train_command(train_dir, val_dir, out_dir, generate, generate_val, textures,
         train_dir=train_dir, val_dir=val_dir, out_dir=out_dir, steps=steps, batch_size=batch_size,
         num_keypoints=num_keypoints, lr=lr, seed=seed, device=device, threads=threads, val_every=val_every,
         loss=LossWeights(use_pose=not no_pose_loss),
-        model=IMPConfig(features=features, num_blocks=num_blocks),
+        model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
     )
     path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,
-                        log=lambda line: click.echo(line, err=True))
+                        feature_weights=feature_weights, log=lambda line: click.echo(line, err=True))
     click.echo(f"weights: {path}")

@@ -60,10 +60,14 @@ class CacheSpec:
     size: tuple[int, int]
     extractor: str = "rootsift"
     version: int = CACHE_VERSION
+    extractor_weights: str | None = None  # learned extractors (SuperPoint) only
 
     def to_json(self) -> dict:
-        return {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
-                "extractor": self.extractor, "version": self.version}
+        d = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
+             "extractor": self.extractor, "version": self.version}
+        if self.extractor_weights is not None:
+            d["extractor_weights"] = self.extractor_weights
+        return d
 
 
 def shard_name(first_seed: int, count: int) -> str:
@@ -127,7 +131,7 @@ def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpe
         return {"path": str(path), "skipped": True, "pairs": 0}
     t0 = time.perf_counter()
     bank = TextureBank(spec.texture_dir)
-    extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints)
+    extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights)
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
     records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
@@ -162,7 +166,8 @@ def _check_spec(out_dir: Path, spec: CacheSpec) -> None:
 
 def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: int = 1, max_keypoints: int = 1024,
                 texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
-                size: tuple[int, int] = (640, 480)) -> list[Path]:
+                size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
+                extractor_weights: str | Path | None = None) -> list[Path]:
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
@@ -173,7 +178,8 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tex = Path(texture_dir) if texture_dir is not None else default_texture_dir()
-    spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])))
+    spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
+                     extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None)
     _check_spec(out, spec)
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]

@@ -11,9 +11,14 @@ from .. import ImpError
 from .trainer import Trainer, TrainConfig, config_dict
 
 
-def _open_cache(path: str):
+def _open_cache(path: str, features: str):
     from ..datasets.cache import load_cache
 
+    meta = Path(path) / "cache.json"
+    if meta.exists():
+        built_with = json.loads(meta.read_text()).get("extractor", "rootsift")
+        if built_with != features:
+            raise ImpError(f"{path} holds {built_with} features, not {features}; build another cache")
     try:
         return load_cache(path)
     except FileNotFoundError as exc:
@@ -26,6 +31,7 @@ def run_training(
     generate_val: int = 0,
     workers: int = 1,
     texture_dir: str | None = None,
+    feature_weights: str | None = None,
     log: Callable[[str], None] = print,
 ) -> Path:
     """Train until cfg.steps (resuming from cfg.out_dir), return the path of the final weights.
@@ -37,14 +43,17 @@ def run_training(
 
     if generate:
         log(f"building {generate} synthetic training pairs in {cfg.train_dir}")
-        build_cache(cfg.train_dir, 0, generate, workers=workers, texture_dir=texture_dir)
+        build_cache(cfg.train_dir, 0, generate, workers=workers, texture_dir=texture_dir,
+                    extractor=cfg.model.features, extractor_weights=feature_weights)
     if generate_val and cfg.val_dir:
         # Seeds far from the training range: the validation scenes are never trained on.
-        build_cache(cfg.val_dir, 1_000_000, generate_val, workers=workers, texture_dir=texture_dir)
-    val = _open_cache(cfg.val_dir) if cfg.val_dir else None
-    _open_cache(cfg.train_dir)  # fail early and clearly when there is no data
+        build_cache(cfg.val_dir, 1_000_000, generate_val, workers=workers, texture_dir=texture_dir,
+                    extractor=cfg.model.features, extractor_weights=feature_weights)
+    features = cfg.model.features
+    val = _open_cache(cfg.val_dir, features) if cfg.val_dir else None
+    _open_cache(cfg.train_dir, features)  # fail early and clearly when there is no data
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps({"time": time.time(), **config_dict(cfg)}, indent=1))
-    trainer = Trainer(cfg, lambda: _open_cache(cfg.train_dir), val, log=log)
+    trainer = Trainer(cfg, lambda: _open_cache(cfg.train_dir, features), val, log=log)
     return trainer.run()

@@ -1,0 +1,79 @@
+"""Held-out synthetic validation of trained weights: matching per block and pose accuracy.
+
+    python -m impcli.training.validate WEIGHTS.pt --val CACHE_DIR [--pairs 200]
+
+Per block: precision and recall of the mutual matches against the depth ground truth
+(all keypoints of each pair, up to the cache's count). Pose: the full test-time procedure
+(Matcher.match_features with the true intrinsics), AUC of the max(R, t) error at 5/10/20 deg.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+import torch
+
+
+def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | None = None) -> dict:
+    from ..datasets.cache import load_cache
+    from ..features.base import Features
+    from ..geometry.metrics import pose_auc
+    from ..geometry.pose import angle_error_rotation, angle_error_translation
+    from ..models.imp import load_model
+    from ..pipeline.matcher import Matcher
+    from .sampling import collate, sample_keypoints
+    from .trainer import block_precision_recall
+
+    if threads:
+        torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    model = load_model(weights)
+    matcher = Matcher(model=model, resize=None)
+    pairs = load_cache(val_dir)
+    rng = np.random.default_rng(0)
+    correct = predicted = total = 0
+    errors = []
+    n = min(num_pairs, len(pairs))
+    for i in range(n):
+        pair = pairs[i]
+        size = min(len(pair["keypoints0"]), len(pair["keypoints1"]))
+        if size < 16:
+            errors.append(np.inf)
+            continue
+        sample = sample_keypoints(pair, size, rng, min_matches=0, max_matches=size)
+        if sample is not None:
+            batch = collate([sample])
+            with torch.no_grad():
+                c, p, t = block_precision_recall(model(batch), batch, model.config.match_threshold)
+            correct, predicted, total = correct + c, predicted + p, total + t
+        f0 = Features(pair["keypoints0"], pair["scores0"], pair["descriptors0"], tuple(pair["image_size0"]))
+        f1 = Features(pair["keypoints1"], pair["scores1"], pair["descriptors1"], tuple(pair["image_size1"]))
+        r = matcher.match_features(f0, f1, pair["K0"], pair["K1"])
+        if r.R is None:
+            errors.append(np.inf)
+        else:
+            errors.append(max(angle_error_rotation(r.R, pair["R"]), angle_error_translation(r.t, pair["t"])))
+    return {
+        "pairs": n,
+        "precision_per_block": (np.asarray(correct) / np.maximum(predicted, 1)).round(4).tolist(),
+        "recall_per_block": (np.asarray(correct) / np.maximum(total, 1)).round(4).tolist(),
+        "pose_auc_5_10_20": [round(a, 4) for a in pose_auc(errors, [5, 10, 20])],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m impcli.training.validate", description=__doc__.split("\n")[0])
+    parser.add_argument("weights")
+    parser.add_argument("--val", required=True, help="validation cache folder")
+    parser.add_argument("--pairs", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    print(json.dumps(validate(args.weights, args.val, args.pairs, args.threads), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
