@@ -62,7 +62,8 @@ def test_untrained_residuals_reduce_to_descriptor_matching() -> None:
     model = IMP(IMPConfig(num_blocks=3)).eval()
     data = random_inputs(30, 40)
     outputs = model(data)
-    d0, d1 = data["descriptors0"], data["descriptors1"]
+    scale = model.config.descriptor_scale
+    d0, d1 = data["descriptors0"] * scale, data["descriptors1"] * scale
     expected = log_optimal_transport(d0 @ d1.transpose(1, 2) / math.sqrt(128), model.assignments[0].dustbin, 10)
     for out in outputs:
         assert torch.allclose(out, expected, atol=1e-5)
