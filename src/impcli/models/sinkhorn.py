@@ -16,12 +16,20 @@ def log_optimal_transport(scores: torch.Tensor, dustbin: torch.Tensor, iteration
     m != n.) Returns log P with rows of real keypoints summing to 1.
     """
     b, m, n = scores.shape
-    device, dtype = scores.device, scores.dtype
+    dtype = scores.dtype
     bins0 = dustbin.to(dtype).expand(b, m, 1)
     bins1 = dustbin.to(dtype).expand(b, 1, n)
     corner = dustbin.to(dtype).expand(b, 1, 1)
     couplings = torch.cat([torch.cat([scores, bins0], -1), torch.cat([bins1, corner], -1)], 1)
 
+    return sinkhorn(couplings, iterations)
+
+
+def sinkhorn(couplings: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Log-domain Sinkhorn on a (B, m+1, n+1) coupling matrix whose last row and column are the
+    dustbins, with the balanced marginals of `log_optimal_transport`. -inf entries stay 0."""
+    b, m, n = couplings.shape[0], couplings.shape[1] - 1, couplings.shape[2] - 1
+    device, dtype = couplings.device, couplings.dtype
     norm = -math.log(m + n)
     log_mu = torch.full((m + 1,), norm, device=device, dtype=dtype)
     log_nu = torch.full((n + 1,), norm, device=device, dtype=dtype)

@@ -16,7 +16,7 @@ from ..geometry.epipolar import sampson_distance_matrix_torch
 from ..geometry.pose import pose_change
 from ..models.imp import IMP
 from ..models.pooling import adaptive_pooling
-from ..models.sinkhorn import mutual_matches
+from ..models.sinkhorn import mutual_matches, sinkhorn
 from .geometry import PoseEstimate, estimate_pose, ransac_threshold_px
 from .options import MatcherOptions
 
@@ -54,16 +54,22 @@ def pose_guided_matches(
     F: np.ndarray,
     threshold_px: float,
     match_threshold: float,
+    renormalize: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero the assignment where the Sampson distance under F exceeds threshold_px, match again.
 
     kpts (m, 2), (n, 2) in pixels. Only pairs within the epipolar band can come out.
+    renormalize: Sinkhorn iterations on the gated matrix (0: the paper's plain mask).
     """
     F_t = torch.as_tensor(F, dtype=torch.float64, device=kpts0.device)
     dist_sq = sampson_distance_matrix_torch(F_t, kpts0.double(), kpts1.double())
     gated = log_assignment.clone()
     inner = gated[0, :-1, :-1]
     inner.masked_fill_(~(dist_sq <= threshold_px**2), float("-inf"))
+    if renormalize:
+        # Transport again inside the band: mass that sat on pairs the pose rules out moves to
+        # the pairs it allows (or the dustbin), instead of vanishing.
+        gated = sinkhorn(gated, renormalize)
     return mutual_matches(gated, match_threshold)
 
 
@@ -159,7 +165,8 @@ def run_loop(
         cur0 = torch.from_numpy(kp0_all).to(device)[keep0]
         cur1 = torch.from_numpy(kp1_all).to(device)[keep1]
         gate = opts.guided_threshold * max(max(size0), max(size1))
-        matches0, mscores = pose_guided_matches(log_p, cur0, cur1, pose.geometry.F, gate, theta_m)
+        matches0, mscores = pose_guided_matches(log_p, cur0, cur1, pose.geometry.F, gate, theta_m,
+                                                opts.guided_renormalize)
         pairs, scores = _pairs(matches0, mscores)
         trace.append({"stage": "pose_guided", "matches": int(len(pairs)), "time_s": time.perf_counter() - start})
 

@@ -29,6 +29,9 @@ class MatcherOptions:
     # Sampson gate of pose-guided matching as a fraction of the long image side:
     # 8 px at 640 px (DESIGN pilot), i.e. 12.8 px at 1024 px (the paper's 12 px).
     guided_threshold: float = 8.0 / 640.0
+    # Sinkhorn iterations on the gated assignment (0: the paper's plain mask). 10 lifted pose
+    # AUC@10 on held-out synthetic pairs from 38.7 to 39.9 (weights/MODEL_CARD.md).
+    guided_renormalize: int = 10
     pooling: bool | None = None  # None = on for eimp, off for imp
     pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
     min_pool_keypoints: int = 256

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 
-def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | None = None) -> dict:
+def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | None = None, blocks: bool = True,
+             **options) -> dict:
     from ..datasets.cache import load_cache
     from ..features.base import Features
     from ..geometry.metrics import pose_auc
@@ -31,7 +32,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     model = load_model(weights)
-    matcher = Matcher(model=model, resize=None)
+    matcher = Matcher(model=model, resize=None, **options)
     pairs = load_cache(val_dir)
     rng = np.random.default_rng(0)
     correct = predicted = total = 0
@@ -44,7 +45,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
             errors.append(np.inf)
             continue
         sample = sample_keypoints(pair, size, rng, min_matches=0, max_matches=size)
-        if sample is not None:
+        if sample is not None and blocks:
             batch = collate([sample])
             with torch.no_grad():
                 c, p, t = block_precision_recall(model(batch), batch, model.config.match_threshold)
@@ -64,14 +65,32 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     }
 
 
+def _parse_option(text: str) -> tuple[str, object]:
+    key, _, value = text.partition("=")
+    lowered = value.strip().lower()
+    if lowered in ("true", "false"):
+        return key.strip(), lowered == "true"
+    for cast in (int, float):
+        try:
+            return key.strip(), cast(value)
+        except ValueError:
+            pass
+    return key.strip(), value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m impcli.training.validate", description=__doc__.split("\n")[0])
     parser.add_argument("weights")
     parser.add_argument("--val", required=True, help="validation cache folder")
     parser.add_argument("--pairs", type=int, default=200)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a Matcher option, e.g. early_stop=false (repeatable)")
+    parser.add_argument("--no-blocks", action="store_true", help="skip the per-block precision / recall")
     args = parser.parse_args(argv)
-    print(json.dumps(validate(args.weights, args.val, args.pairs, args.threads), indent=1))
+    options = dict(_parse_option(o) for o in args.option)
+    print(json.dumps(validate(args.weights, args.val, args.pairs, args.threads, blocks=not args.no_blocks,
+                              **options), indent=1))
     return 0
 
 
