@@ -89,7 +89,8 @@ def test_eimp_prunes_for_real_and_returns_original_indices(image0) -> None:
     # A crop: most keypoints of image 0 have no partner, so pooling has something to remove.
     h, w = image0.shape[:2]
     crop = np.ascontiguousarray(image0[: h // 2, : w // 2])
-    opts = dict(max_keypoints=1024, resize=None, early_stop=False, first_pose_block=1)
+    # Pose-guided matching off: the matches are the network's own, so only the index maps decide.
+    opts = dict(max_keypoints=1024, resize=None, early_stop=False, first_pose_block=1, pose_guided=False)
     imp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="imp", **opts).match(image0, crop)
     eimp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="eimp", min_pool_keypoints=64, **opts).match(
         image0, crop
