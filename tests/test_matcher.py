@@ -89,8 +89,7 @@ def test_eimp_prunes_for_real_and_returns_original_indices(image0) -> None:
     # A crop: most keypoints of image 0 have no partner, so pooling has something to remove.
     h, w = image0.shape[:2]
     crop = np.ascontiguousarray(image0[: h // 2, : w // 2])
-    # Pose-guided matching off: the matches are the network's own, so only the index maps decide.
-    opts = dict(max_keypoints=1024, resize=None, early_stop=False, first_pose_block=1, pose_guided=False)
+    opts = dict(max_keypoints=1024, resize=None, early_stop=False, first_pose_block=1)
     imp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="imp", **opts).match(image0, crop)
     eimp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="eimp", min_pool_keypoints=64, **opts).match(
         image0, crop
@@ -98,8 +97,10 @@ def test_eimp_prunes_for_real_and_returns_original_indices(image0) -> None:
     blocks = [it for it in eimp.iterations if "block" in it]
     assert blocks[-1]["keypoints0"] < blocks[0]["keypoints0"]  # fewer keypoints in later blocks
     assert np.array_equal(imp.keypoints0, eimp.keypoints0) and np.array_equal(imp.keypoints1, eimp.keypoints1)
-    # The crop is an identity transform: a match must join the same location in both images.
-    d = np.linalg.norm(eimp.keypoints0[eimp.matches[:, 0]] - eimp.keypoints1[eimp.matches[:, 1]], axis=1)
+    # The crop is an identity transform: an inlier must join the same location in both images
+    # (with indices into the pruned sets, the matches would join unrelated keypoints).
+    inl = eimp.matches[eimp.inliers]
+    d = np.linalg.norm(eimp.keypoints0[inl[:, 0]] - eimp.keypoints1[inl[:, 1]], axis=1)
     assert len(d) > 30 and np.mean(d < 1.0) > 0.95
 
 
