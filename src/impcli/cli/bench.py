@@ -55,7 +55,10 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, json_out):
         table.add_row(str(row.keypoints), row.mode, f"{row.median_s:.3f} s", f"{ratio:.2f}" if ratio else "-",
                       f"{row.blocks:.1f}", f"{row.kept_last_block[0]} / {row.kept_last_block[1]}", str(row.matches),
                       f"{row.peak_rss_gb:.2f} GB")
-    stdout_console().print(table)
+    out = stdout_console()
+    if not out.is_terminal:
+        out.width = 150  # a file or pipe: do not squeeze the table into 80 columns
+    out.print(table)
     click.echo(f"feature extraction: {report.extract_s:.3f} s per image ({report.image_size[0]}x{report.image_size[1]})")
     if json_out:
         write_json_atomic(json_out, report.to_dict())
