@@ -93,6 +93,10 @@ def test_blocks_return_attention_probabilities() -> None:
         assert torch.allclose(a.sum(-1), torch.ones(a.shape[:-1]), atol=1e-5)
     score = received_attention(att.cross1)
     assert score.shape == (11,) and float(score.sum()) == pytest.approx(1.0, abs=1e-5)
+    # A block can keep only a summary of its attention (what EIMP reads), or nothing.
+    z0, z1, reduced = model.block(0, x0, x1, received_attention)
+    assert torch.equal(z0, y0) and reduced.self0.shape == (11,) and reduced.cross0.shape == (17,)
+    assert model.block(0, x0, x1, lambda p: None)[2].self0 is None
 
 
 def test_model_keeps_no_state_between_calls() -> None:
@@ -126,6 +130,12 @@ def test_pooling_keeps_candidates_and_small_sets() -> None:
     # A lower threshold (uncertain pose) keeps at least as many.
     keep0_low, _ = adaptive_pooling(log_p, att, threshold=0.02, min_keypoints=256)
     assert len(keep0_low) >= len(keep0)
+    # The paper's stricter candidates (best-partner probability) keep no more.
+    keep0_best, _ = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=256, candidates="best_match")
+    assert len(keep0_best) <= len(keep0)
+    # Scores reduced inside the block give the same selection as the full probabilities.
+    reduced = BlockAttention(*(received_attention(a) for a in (att.self0, att.self1, att.cross0, att.cross1)))
+    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2)[0], keep0)
     # Sets of at most min_keypoints are never pruned.
     small0, small1 = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=500)
     assert len(small0) == n0 and len(small1) == n1

@@ -40,7 +40,8 @@ from ..io.images import load_image
 from ..models.imp import IMP
 from ..models.nearest_neighbor import mutual_nn, nn_ratio
 from ..pipeline.geometry import estimate_pose, ransac_threshold_px
-from ..pipeline.matcher import Matcher, resolve_device
+from ..devices import resolve_device
+from ..pipeline.matcher import Matcher
 from ..pipeline.options import MatcherOptions
 from ..robust import estimate_homography
 from .pairs import POSE, HomographyPair, Pair, PosePair, read_pairs

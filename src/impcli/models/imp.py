@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -99,8 +99,14 @@ class Attention(nn.Module):
     def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
         """(B, N, D), (B, M, D) -> probabilities (B, H, N, M)."""
         q, k = self.split(self.q(x)), self.split(self.k(source))
-        logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])
-        return logits.softmax(-1)
+        logits = (q / math.sqrt(q.shape[-1])) @ k.transpose(-1, -2)
+        if torch.is_grad_enabled():
+            return logits.softmax(-1)
+        # Inference: softmax in place, one N x M buffer instead of three (1 GB each at 8k points).
+        logits -= logits.amax(-1, keepdim=True)
+        logits.exp_()
+        logits /= logits.sum(-1, keepdim=True)
+        return logits
 
 
 class MessagePass(nn.Module):
@@ -149,12 +155,20 @@ class SharedAttention(nn.Module):
 
 @dataclass
 class BlockAttention:
-    """Attention probabilities of one block: self and cross, queries in image 0 and image 1."""
+    """Attention of one block: self and cross, queries in image 0 and image 1.
 
-    self0: torch.Tensor
-    self1: torch.Tensor
-    cross0: torch.Tensor  # queries in image 0, keys in image 1
-    cross1: torch.Tensor  # queries in image 1, keys in image 0
+    Each field holds the probabilities (B, H, N_queries, N_keys), or what the block's `reduce`
+    made of them (e.g. per-key scores), or None.
+    """
+
+    self0: Any
+    self1: Any
+    cross0: Any  # queries in image 0, keys in image 1
+    cross1: Any  # queries in image 1, keys in image 0
+
+
+def _keep_all(prob: torch.Tensor) -> torch.Tensor:
+    return prob
 
 
 class Block(nn.Module):
@@ -165,10 +179,15 @@ class Block(nn.Module):
         self.self_attention = SharedAttention(dim, heads, cross=False)
         self.cross_attention = SharedAttention(dim, heads, cross=True)
 
-    def forward(self, x0: torch.Tensor, x1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, BlockAttention]:
+    def forward(
+        self, x0: torch.Tensor, x1: torch.Tensor, reduce: Callable[[torch.Tensor], Any] = _keep_all
+    ) -> tuple[torch.Tensor, torch.Tensor, BlockAttention]:
+        """`reduce` is applied to each attention matrix as soon as its layer is done, so that the
+        full (N x N) matrices of the self layer are freed before the cross layer makes its own."""
         x0, x1, s0, s1 = self.self_attention(x0, x1)
+        s0, s1 = reduce(s0), reduce(s1)
         x0, x1, c0, c1 = self.cross_attention(x0, x1)
-        return x0, x1, BlockAttention(s0, s1, c0, c1)
+        return x0, x1, BlockAttention(s0, s1, reduce(c0), reduce(c1))
 
 
 class MatchAssignment(nn.Module):
@@ -211,9 +230,9 @@ class IMP(nn.Module):
         return d + self.encoder(normalize_keypoints(kpts, size), scores)
 
     def block(
-        self, index: int, x0: torch.Tensor, x1: torch.Tensor
+        self, index: int, x0: torch.Tensor, x1: torch.Tensor, reduce: Callable[[torch.Tensor], Any] = _keep_all
     ) -> tuple[torch.Tensor, torch.Tensor, BlockAttention]:
-        return self.blocks[index](x0, x1)
+        return self.blocks[index](x0, x1, reduce)
 
     def assign(self, index: int, x0: torch.Tensor, x1: torch.Tensor, iterations: int | None = None) -> torch.Tensor:
         """Log assignment (B, m+1, n+1) of block `index`."""

@@ -21,6 +21,11 @@ def received_attention(prob: torch.Tensor) -> torch.Tensor:
     return score / score.sum().clamp_min(1e-12)
 
 
+def _scores(attention: torch.Tensor) -> torch.Tensor:
+    """Per-key scores from probabilities (B, H, Nq, Nk), or scores already reduced (Nk,)."""
+    return received_attention(attention) if attention.dim() == 4 else attention
+
+
 def _keep(candidates: torch.Tensor, self_score: torch.Tensor, cross_score: torch.Tensor, min_keypoints: int) -> torch.Tensor:
     n = candidates.numel()
     if n <= min_keypoints or not bool(candidates.any()):
@@ -31,8 +36,18 @@ def _keep(candidates: torch.Tensor, self_score: torch.Tensor, cross_score: torch
     return torch.nonzero(keep).squeeze(1)
 
 
+def best_match_probability(log_assignment: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Probability of each keypoint's best partner in the other image: (B, m), (B, n)."""
+    inner = log_assignment[:, :-1, :-1].exp()
+    return inner.max(2).values, inner.max(1).values
+
+
 def adaptive_pooling(
-    log_assignment: torch.Tensor, attention: BlockAttention, threshold: float, min_keypoints: int = 256
+    log_assignment: torch.Tensor,
+    attention: BlockAttention,  # probabilities, or received_attention of them
+    threshold: float,
+    min_keypoints: int = 256,
+    candidates: str = "matchability",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices of the keypoints to keep in image 0 and image 1.
 
@@ -40,12 +55,16 @@ def adaptive_pooling(
     threshold = theta_m * r with r the inlier ratio of the current pose: an uncertain pose lowers
     the bar and keeps more. Kept as well: keypoints whose self or cross attention score is at
     least the median score of the candidates. Sets of min_keypoints or fewer, or without any
-    candidate, are kept whole.
+    candidate, are kept whole. candidates="best_match" uses the probability of the keypoint's best
+    partner instead of its matchability (the paper's "matched keypoints"; stricter).
     """
-    match0, match1 = matchability(log_assignment)
-    self0, self1 = received_attention(attention.self0), received_attention(attention.self1)
+    if candidates == "best_match":
+        match0, match1 = best_match_probability(log_assignment)
+    else:
+        match0, match1 = matchability(log_assignment)
+    self0, self1 = _scores(attention.self0), _scores(attention.self1)
     # Cross attention received by image-0 keypoints comes from image-1 queries, and vice versa.
-    cross0, cross1 = received_attention(attention.cross1), received_attention(attention.cross0)
+    cross0, cross1 = _scores(attention.cross1), _scores(attention.cross0)
     keep0 = _keep(match0[0] >= threshold, self0, cross0, min_keypoints)
     keep1 = _keep(match1[0] >= threshold, self1, cross1, min_keypoints)
     return keep0, keep1

@@ -15,7 +15,7 @@ from ..features.base import Features
 from ..geometry.epipolar import sampson_distance_matrix_torch
 from ..geometry.pose import pose_change
 from ..models.imp import IMP
-from ..models.pooling import adaptive_pooling
+from ..models.pooling import adaptive_pooling, received_attention
 from ..models.sinkhorn import mutual_matches, sinkhorn
 from .geometry import PoseEstimate, estimate_pose, ransac_threshold_px
 from .options import MatcherOptions
@@ -38,6 +38,10 @@ def _to_tensors(f: Features, device: torch.device):
     desc = torch.from_numpy(np.ascontiguousarray(f.descriptors, np.float32))[None].to(device)
     size = torch.tensor([f.image_size], dtype=torch.float32, device=device)
     return kpts, scores, desc, size
+
+
+def _discard(_: torch.Tensor) -> None:
+    return None
 
 
 def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -108,7 +112,9 @@ def run_loop(
     for t in range(num_blocks):
         start = time.perf_counter()
         entry = {"block": t + 1, "keypoints0": int(len(keep0)), "keypoints1": int(len(keep1))}
-        x0, x1, attention = model.block(t, x0, x1)
+        # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP); the full
+        # attention matrices are 4 x N^2 floats each, 1 GB apiece at 8k keypoints.
+        x0, x1, attention = model.block(t, x0, x1, received_attention if pooling else _discard)
         is_last = t == num_blocks - 1
         if not (pooling or is_last or t + 1 >= opts.first_pose_block):
             # Nothing reads this block's matches: IMP skips its Sinkhorn (half a block's time).
@@ -142,7 +148,8 @@ def run_loop(
             ratio = 1.0
             if opts.pose_uncertainty:
                 ratio = estimate.geometry.inlier_ratio if estimate is not None and estimate.ok else 0.0
-            sel0, sel1 = adaptive_pooling(log_p, attention, theta_m * ratio, opts.min_pool_keypoints)
+            sel0, sel1 = adaptive_pooling(log_p, attention, theta_m * ratio, opts.min_pool_keypoints,
+                                          opts.pool_candidates)
             if len(sel0) < len(keep0):
                 x0, keep0 = x0.index_select(1, sel0), keep0[sel0]
             if len(sel1) < len(keep1):

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from .. import ImpError
+from ..devices import resolve_device
 from ..features import get_extractor
 from ..features.base import Features
 from ..io.images import load_image
@@ -23,18 +24,6 @@ from .result import MatchResult
 
 ImageInput = Union[str, os.PathLike, np.ndarray]
 MATCHER_WEIGHTS_ENV = "IMPCLI_MATCHER_WEIGHTS"
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto' picks CUDA when it is there, else the CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ImpError(f"device {name!r} asked for, but CUDA is not available (try --device cpu)")
-    try:
-        return torch.device(name)
-    except RuntimeError:
-        raise ImpError(f"unknown device {name!r}; use cpu, cuda or auto") from None
 
 
 def find_matcher_weights(features: str, explicit: str | os.PathLike | None = None) -> Path:

@@ -35,6 +35,7 @@ class MatcherOptions:
     pooling: bool | None = None  # None = on for eimp, off for imp
     pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
     min_pool_keypoints: int = 256
+    pool_candidates: str = "matchability"  # or "best_match": see models.pooling.adaptive_pooling
     # Robust estimator threshold in px for an image whose long side is 640 px, scaled with
     # the image size (SuperGlue's protocol uses 1 px at 640 px).
     ransac_threshold: float = 1.0
@@ -49,6 +50,8 @@ class MatcherOptions:
             raise ImpError("resize must be positive (or 0 for no resizing)")
         if self.num_blocks is not None and self.num_blocks < 1:
             raise ImpError("num_blocks must be at least 1")
+        if self.pool_candidates not in ("matchability", "best_match"):
+            raise ImpError("pool_candidates must be 'matchability' or 'best_match'")
         if self.first_pose_block < 1:
             raise ImpError("first_pose_block must be at least 1")
 

@@ -12,7 +12,7 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
-from .. import ImpError
+from ..devices import resolve_device
 from ..models.imp import IMP, IMPConfig, save_model
 from ..models.sinkhorn import mutual_matches
 from .losses import LossWeights, total_loss
@@ -44,14 +44,6 @@ class TrainConfig:
     reload_every: int = 200  # re-list the training cache: it may still be growing
     loss: LossWeights = field(default_factory=LossWeights)
     model: IMPConfig = field(default_factory=IMPConfig)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ImpError("CUDA was asked for but is not available; use --device cpu")
-    return torch.device(name)
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
