@@ -121,21 +121,22 @@ def test_pooling_keeps_candidates_and_small_sets() -> None:
         torch.rand(1, 4, n0, n1).softmax(-1),
         torch.rand(1, 4, n1, n0).softmax(-1),
     )
-    keep0, keep1 = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=256)
+    keep0, keep1 = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=256, candidates="matchability")
     m0, m1 = matchability(log_p)
     candidates0 = torch.nonzero(m0[0] >= 0.2).squeeze(1)
     assert set(candidates0.tolist()) <= set(keep0.tolist())
     assert len(keep0) < n0  # real pruning
     assert torch.all(keep0[1:] > keep0[:-1])  # sorted, unique indices
     # A lower threshold (uncertain pose) keeps at least as many.
-    keep0_low, _ = adaptive_pooling(log_p, att, threshold=0.02, min_keypoints=256)
+    keep0_low, _ = adaptive_pooling(log_p, att, threshold=0.02, min_keypoints=256, candidates="matchability")
     assert len(keep0_low) >= len(keep0)
     # The paper's stricter candidates (best-partner probability) keep no more.
     keep0_best, _ = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=256, candidates="best_match")
     assert len(keep0_best) <= len(keep0)
     # Scores reduced inside the block give the same selection as the full probabilities.
     reduced = BlockAttention(*(received_attention(a) for a in (att.self0, att.self1, att.cross0, att.cross1)))
-    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2)[0], keep0)
+    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2, candidates="matchability")[0], keep0)
+    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2)[0], keep0_best)
     # Sets of at most min_keypoints are never pruned.
     small0, small1 = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=500)
     assert len(small0) == n0 and len(small1) == n1

@@ -24,7 +24,7 @@ MODES: dict[str, dict] = {
     "imp-all": {"mode": "imp", "early_stop": False},
     "imp": {"mode": "imp"},
     "eimp": {"mode": "eimp"},
-    "eimp-best": {"mode": "eimp", "pool_candidates": "best_match"},
+    "eimp-matchability": {"mode": "eimp", "pool_candidates": "matchability"},
 }
 
 

@@ -47,16 +47,16 @@ def adaptive_pooling(
     attention: BlockAttention,  # probabilities, or received_attention of them
     threshold: float,
     min_keypoints: int = 256,
-    candidates: str = "matchability",
+    candidates: str = "best_match",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices of the keypoints to keep in image 0 and image 1.
 
-    Candidates have matchability (1 - dustbin probability) >= threshold, where the caller sets
+    Candidates have a best-partner probability (the paper's "matched keypoints", the default) or a
+    matchability (1 - dustbin probability; candidates="matchability") >= threshold, where the caller sets
     threshold = theta_m * r with r the inlier ratio of the current pose: an uncertain pose lowers
     the bar and keeps more. Kept as well: keypoints whose self or cross attention score is at
     least the median score of the candidates. Sets of min_keypoints or fewer, or without any
-    candidate, are kept whole. candidates="best_match" uses the probability of the keypoint's best
-    partner instead of its matchability (the paper's "matched keypoints"; stricter).
+    candidate, are kept whole.
     """
     if candidates == "best_match":
         match0, match1 = best_match_probability(log_assignment)

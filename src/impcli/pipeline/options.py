@@ -35,7 +35,11 @@ class MatcherOptions:
     pooling: bool | None = None  # None = on for eimp, off for imp
     pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
     min_pool_keypoints: int = 256
-    pool_candidates: str = "matchability"  # or "best_match": see models.pooling.adaptive_pooling
+    # Pooling candidates: "best_match" (the paper's matched keypoints: best-partner probability
+    # >= theta_m * r) or "matchability" (1 - dustbin probability, DESIGN.md's reading). At 2k
+    # keypoints best_match ran at 0.51x IMP-all against 0.71x, with pose AUC@10 within 1 point of
+    # IMP on every dev pose set (README, Performance).
+    pool_candidates: str = "best_match"
     # Robust estimator threshold in px for an image whose long side is 640 px, scaled with
     # the image size (SuperGlue's protocol uses 1 px at 640 px).
     ransac_threshold: float = 1.0
