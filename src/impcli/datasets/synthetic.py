@@ -27,6 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..geometry.epipolar import essential_from_pose, fundamental_from_essential
+
 #: Scene kinds, drawn uniformly by :func:`generate_pair`.
 SCENE_KINDS = ("room", "boxes", "floating")
 
@@ -75,18 +77,12 @@ class SyntheticPair:
     @property
     def E(self) -> np.ndarray:
         """Essential matrix, ``x1n^T E x0n = 0`` for normalised coordinates."""
-        return skew(self.t) @ self.R
+        return essential_from_pose(self.R, self.t)
 
     @property
     def F(self) -> np.ndarray:
         """Fundamental matrix, ``x1^T F x0 = 0`` for pixel coordinates."""
-        return np.linalg.inv(self.K1).T @ self.E @ np.linalg.inv(self.K0)
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrix: ``skew(v) @ w == np.cross(v, w)``."""
-    x, y, z = (float(c) for c in v)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        return fundamental_from_essential(self.E, self.K0, self.K1)
 
 
 @dataclass
