@@ -7,7 +7,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 import torch
@@ -187,7 +187,7 @@ class Trainer:
         recall = (np.asarray(correct) / np.maximum(total, 1)).tolist()
         return {"precision": precision, "recall": recall}
 
-    def run(self, progress: Iterable | None = None) -> Path:
+    def run(self) -> Path:
         log_file = (self.out / "log.jsonl").open("a")
         t0, since = time.time(), self.step
         while self.step < self.cfg.steps:
