@@ -229,3 +229,26 @@ def test_sigkill_mid_batch_leaves_valid_files_and_a_rerun_finishes_the_rest(tmp_
     assert len(list(json_dir.glob("*.json"))) == 6
     for name, mtime in finished.items():  # finished pairs were not redone
         assert (json_dir / name).stat().st_mtime_ns == mtime
+
+
+def test_one_parser_for_batch_and_eval(tmp_path):
+    """batch reads what eval reads (homography lines too); only eval insists on upright pairs."""
+    from impcli.evaluation.pairs import read_pairs as read_eval_pairs
+
+    fields = GT_LINE.split()
+    rotated = " ".join(fields[:2] + ["1", "0"] + fields[4:])
+    path = tmp_path / "pairs.txt"
+    path.write_text(rotated + "\n")
+    (entry,) = read_pairs(path)
+    assert entry.rotations == (1, 0) and entry.K0 is not None and entry.T_0to1 is not None
+    with pytest.raises(ImpError, match="rot0 = 1 is not supported"):
+        read_eval_pairs(path)
+
+    path.write_text("a.png b.png 2 0 0 0 2 0 0 0 1\n")
+    (entry,) = read_pairs(path)
+    assert np.allclose(entry.H, np.diag([2.0, 2.0, 1.0])) and entry.K0 is None
+    assert read_eval_pairs(path).kind == "homography"
+
+    path.write_text(" ".join(fields[:2] + ["0.5", "0"] + fields[4:]) + "\n")
+    with pytest.raises(ImpError, match="rot0 must be an integer"):
+        read_pairs(path)

@@ -1,13 +1,12 @@
-"""Pairs files with ground truth: relative poses (SuperGlue's pairs_with_gt) or homographies.
+"""Evaluation pairs: every line of the file must carry ground truth, of one kind per file.
 
-One pair per line, whitespace-separated; blank lines and lines starting with '#' are skipped.
+The lines are read by the one pairs parser, :mod:`impcli.io.pairs`:
 
-* Pose:       ``name0 name1 rot0 rot1 K0[9] K1[9] T_0to1[16]`` (38 columns). K is row-major
-  for the image as stored; T_0to1 (row-major 4x4) maps camera-0 coordinates to camera-1.
-* Homography: ``name0 name1 H[9]`` (11 columns). H (row-major) maps image-0 pixels to
-  image-1 pixels.
+* Pose:       ``name0 name1 rot0 rot1 K0[9] K1[9] T_0to1[16]`` (38 columns).
+* Homography: ``name0 name1 H[9]`` (11 columns).
 
-The format is told by the column count, and one file holds one format.
+Stricter than matching: a line without ground truth is an error, and so are non-zero
+rot0 / rot1 (see :func:`_check_upright`).
 """
 
 from __future__ import annotations
@@ -20,15 +19,11 @@ from typing import Union
 import numpy as np
 
 from .. import ImpError
-from ..geometry.pose import intrinsics_from_array
+from ..io.pairs import PairEntry, parse_pair_line
+from ..io.pairs import read_pairs as read_entries
 
 POSE = "pose"
 HOMOGRAPHY = "homography"
-POSE_COLUMNS = 38
-HOMOGRAPHY_COLUMNS = 11
-
-#: Tolerance on R^T R = I and on the last row of T_0to1; files store about 10 digits.
-_RIGID_TOL = 1e-4
 
 
 @dataclass(frozen=True)
@@ -69,102 +64,43 @@ class PairsFile:
     pairs: list[Pair]
 
 
-def _numbers(fields: list[str], where: str) -> np.ndarray:
-    try:
-        values = np.array([float(f) for f in fields], dtype=np.float64)
-    except ValueError:
-        raise ImpError(f"{where}: expected numbers after the two image names") from None
-    if not np.all(np.isfinite(values)):
-        raise ImpError(f"{where}: NaN or infinity in the ground truth")
-    return values
+def _check_upright(entry: PairEntry, where: str) -> None:
+    for label, value in zip(("rot0", "rot1"), entry.rotations):
+        if value != 0:
+            # SuperGlue turns the image upright by rot x 90 degrees before matching and rotates
+            # K and T_0to1 to that frame, so its scores are those of upright images. We match
+            # images as stored; accepting the column silently would report numbers under a
+            # different protocol than the file asks for.
+            raise ImpError(
+                f"{where}: {label} = {value} is not supported (only 0): impcli evaluates images "
+                "as stored; rotate them upright and rotate K and T_0to1 to match beforehand"
+            )
 
 
-def _rotation(field: str, label: str, where: str) -> int:
-    try:
-        value = float(field)
-    except ValueError:
-        raise ImpError(f"{where}: {label} must be an integer, got {field!r}") from None
-    if value != 0:
-        # SuperGlue turns the image upright by rot x 90 degrees before matching and rotates
-        # K and T_0to1 to that frame, so its scores are those of upright images. We match
-        # images as stored; accepting the column silently would report numbers under a
-        # different protocol than the file asks for.
-        raise ImpError(
-            f"{where}: {label} = {field} is not supported (only 0): impcli evaluates images "
-            "as stored; rotate them upright and rotate K and T_0to1 to match beforehand"
-        )
-    return 0
-
-
-def _intrinsics(values: np.ndarray, label: str, where: str) -> np.ndarray:
-    try:
-        return intrinsics_from_array(values)
-    except ImpError as exc:
-        raise ImpError(f"{where}: {label}: {exc}") from None
-
-
-def _rigid_transform(values: np.ndarray, where: str) -> np.ndarray:
-    T = values.reshape(4, 4)
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=_RIGID_TOL):
-        raise ImpError(f"{where}: the last row of T_0to1 must be 0 0 0 1")
-    if not np.allclose(R.T @ R, np.eye(3), atol=_RIGID_TOL) or np.linalg.det(R) < 0:
-        raise ImpError(f"{where}: the rotation part of T_0to1 is not a rotation matrix")
-    return T
-
-
-def _homography(values: np.ndarray, where: str) -> np.ndarray:
-    H = values.reshape(3, 3)
-    scale = np.abs(H).max()
-    if scale == 0 or abs(np.linalg.det(H / scale)) < 1e-12:
-        raise ImpError(f"{where}: the homography is singular")
-    return H
+def _with_ground_truth(entry: PairEntry, where: str) -> Pair:
+    if entry.T_0to1 is not None:
+        _check_upright(entry, where)
+        return PosePair(entry.name0, entry.name1, entry.K0, entry.K1, entry.T_0to1, line=entry.line)
+    if entry.H is not None:
+        return HomographyPair(entry.name0, entry.name1, entry.H, line=entry.line)
+    raise ImpError(f"{where}: no ground truth on this line (an image pair only)")
 
 
 def parse_pair(line: str, where: str, line_number: int = 0) -> Pair:
     """One pair from one line of text; `where` (e.g. "pairs.txt:3") prefixes errors."""
-    fields = line.split()
-    if len(fields) == POSE_COLUMNS:
-        name0, name1 = fields[:2]
-        _rotation(fields[2], "rot0", where)
-        _rotation(fields[3], "rot1", where)
-        values = _numbers(fields[4:], where)
-        return PosePair(
-            name0=name0,
-            name1=name1,
-            K0=_intrinsics(values[0:9], "K0", where),
-            K1=_intrinsics(values[9:18], "K1", where),
-            T_0to1=_rigid_transform(values[18:34], where),
-            line=line_number,
-        )
-    if len(fields) == HOMOGRAPHY_COLUMNS:
-        values = _numbers(fields[2:], where)
-        return HomographyPair(fields[0], fields[1], _homography(values, where), line=line_number)
-    if len(fields) in (2, 4):
-        raise ImpError(f"{where}: no ground truth on this line (an image pair only)")
-    raise ImpError(
-        f"{where}: {len(fields)} columns; expected {POSE_COLUMNS} "
-        f"(name0 name1 rot0 rot1 K0[9] K1[9] T_0to1[16]) or {HOMOGRAPHY_COLUMNS} (name0 name1 H[9])"
-    )
+    entry = parse_pair_line(line, where, line_number)
+    if entry is None:
+        raise ImpError(f"{where}: empty line")
+    return _with_ground_truth(entry, where)
 
 
 def read_pairs(path: Union[str, os.PathLike]) -> PairsFile:
     """Parse a pairs file; ImpError naming file and line for anything malformed."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ImpError(f"pairs file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ImpError(f"cannot read pairs file {path}: {exc}") from None
-
     pairs: list[Pair] = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if not stripped or stripped.startswith("#"):
-            continue
-        where = f"{path}:{number}"
-        pair = parse_pair(stripped, where, number)
+    for entry in read_entries(path, unique=False):
+        where = f"{path}:{entry.line}"
+        pair = _with_ground_truth(entry, where)
         if pairs and pair.kind != pairs[0].kind:
             raise ImpError(
                 f"{where}: a {pair.kind} pair in a file of {pairs[0].kind} pairs (line {pairs[0].line})"
