@@ -77,6 +77,40 @@ def pose_guided_matches(
     return mutual_matches(gated, match_threshold)
 
 
+def _pose_has_converged(previous: PoseEstimate | None, estimate: PoseEstimate, opts: MatcherOptions,
+                        entry: dict) -> bool:
+    """The paper's stop test: R and t moved less than theta_P since the previous block."""
+    if previous is None or estimate.R is None or previous.R is None:
+        return False
+    d_rot, d_trans = pose_change(previous.R, previous.t, estimate.R, estimate.t)
+    entry["pose_change_deg"] = float(max(d_rot, d_trans))
+    return opts.early_stop and max(d_rot, d_trans) < opts.pose_threshold_deg
+
+
+def _pool(x: torch.Tensor, keep: torch.Tensor, selected: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop the keypoints pooling did not select, and keep the map to original indices."""
+    if len(selected) < len(keep):
+        return x.index_select(1, selected), keep[selected]
+    return x, keep
+
+
+@dataclass
+class _Images:
+    """The two keypoint sets as the loop sees them: original pixels and sizes."""
+
+    feats0: Features
+    feats1: Features
+    K0: np.ndarray | None
+    K1: np.ndarray | None
+
+    def estimate(self, pairs: np.ndarray, keep0: torch.Tensor, keep1: torch.Tensor, ransac_px: float,
+                 confidence: float) -> PoseEstimate:
+        """Robust pose of current-index pairs, in original pixels."""
+        idx0, idx1 = keep0.cpu().numpy()[pairs[:, 0]], keep1.cpu().numpy()[pairs[:, 1]]
+        return estimate_pose(self.feats0.keypoints[idx0], self.feats1.keypoints[idx1], self.feats0.image_size,
+                             self.feats1.image_size, self.K0, self.K1, ransac_px, confidence)
+
+
 @torch.no_grad()
 def run_loop(
     model: IMP,
@@ -86,12 +120,13 @@ def run_loop(
     K0: np.ndarray | None = None,
     K1: np.ndarray | None = None,
 ) -> LoopOutcome:
+    """Blocks until the pose converges (or the last block), then pose-guided matching."""
     device = next(model.parameters()).device
     cfg = model.config
     theta_m = cfg.match_threshold if opts.match_threshold is None else opts.match_threshold
     num_blocks = min(opts.num_blocks or cfg.num_blocks, cfg.num_blocks)
-    size0, size1 = feats0.image_size, feats1.image_size
-    ransac_px = ransac_threshold_px(size0, size1, opts.ransac_threshold)
+    images = _Images(feats0, feats1, K0, K1)
+    ransac_px = ransac_threshold_px(feats0.image_size, feats1.image_size, opts.ransac_threshold)
     pooling = opts.use_pooling
 
     k0, s0, d0, z0 = _to_tensors(feats0, device)
@@ -100,10 +135,8 @@ def run_loop(
     # Maps from the current (possibly pruned) keypoint sets to the original indices.
     keep0 = torch.arange(len(feats0), device=device)
     keep1 = torch.arange(len(feats1), device=device)
-    kp0_all, kp1_all = feats0.keypoints, feats1.keypoints
 
     trace: list[dict] = []
-    flags: list[str] = []
     pose: PoseEstimate | None = None
     previous: PoseEstimate | None = None
     log_p = None
@@ -112,36 +145,28 @@ def run_loop(
     for t in range(num_blocks):
         start = time.perf_counter()
         entry = {"block": t + 1, "keypoints0": int(len(keep0)), "keypoints1": int(len(keep1))}
+        trace.append(entry)
         # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP); the full
         # attention matrices are 4 x N^2 floats each, 1 GB apiece at 8k keypoints.
         x0, x1, attention = model.block(t, x0, x1, received_attention if pooling else _discard)
         is_last = t == num_blocks - 1
-        if not (pooling or is_last or t + 1 >= opts.first_pose_block):
+        pose_block = t + 1 >= opts.first_pose_block
+        if not (pooling or is_last or pose_block):
             # Nothing reads this block's matches: IMP skips its Sinkhorn (half a block's time).
             entry["time_s"] = time.perf_counter() - start
-            trace.append(entry)
             continue
         log_p = model.assign(t, x0, x1)
-        matches0, mscores = mutual_matches(log_p, theta_m)
-        pairs, scores = _pairs(matches0, mscores)
+        pairs, scores = _pairs(*mutual_matches(log_p, theta_m))
         entry["matches"] = int(len(pairs))
 
-        wants_pose = (t + 1 >= opts.first_pose_block) or (pooling and not is_last)
         estimate = None
-        if wants_pose:
-            idx0, idx1 = keep0.cpu().numpy()[pairs[:, 0]], keep1.cpu().numpy()[pairs[:, 1]]
-            estimate = estimate_pose(
-                kp0_all[idx0], kp1_all[idx1], size0, size1, K0, K1, ransac_px, opts.ransac_confidence
-            )
+        if pose_block or (pooling and not is_last):
+            estimate = images.estimate(pairs, keep0, keep1, ransac_px, opts.ransac_confidence)
             entry["inliers"] = int(estimate.geometry.num_inliers) if estimate.ok else 0
-            if estimate.ok:
-                pose = estimate
+            pose = estimate if estimate.ok else pose
         converged = False
-        if t + 1 >= opts.first_pose_block and estimate is not None:
-            if previous is not None and estimate.R is not None and previous.R is not None:
-                d_rot, d_trans = pose_change(previous.R, previous.t, estimate.R, estimate.t)
-                entry["pose_change_deg"] = float(max(d_rot, d_trans))
-                converged = opts.early_stop and max(d_rot, d_trans) < opts.pose_threshold_deg
+        if pose_block and estimate is not None:
+            converged = _pose_has_converged(previous, estimate, opts, entry)
             previous = estimate if estimate.R is not None else None
 
         if pooling and not converged and not is_last:
@@ -150,31 +175,26 @@ def run_loop(
                 ratio = estimate.geometry.inlier_ratio if estimate is not None and estimate.ok else 0.0
             sel0, sel1 = adaptive_pooling(log_p, attention, theta_m * ratio, opts.min_pool_keypoints,
                                           opts.pool_candidates)
-            if len(sel0) < len(keep0):
-                x0, keep0 = x0.index_select(1, sel0), keep0[sel0]
-            if len(sel1) < len(keep1):
-                x1, keep1 = x1.index_select(1, sel1), keep1[sel1]
+            x0, keep0 = _pool(x0, keep0, sel0)
+            x1, keep1 = _pool(x1, keep1, sel1)
         entry["time_s"] = time.perf_counter() - start
-        trace.append(entry)
         if converged:
             break
 
     if log_p is None:
         return LoopOutcome(np.zeros((0, 2), np.int64), np.zeros(0, np.float32), None, trace, ["no_keypoints"])
-    if pose is None:
-        flags.append("no_pose")
+    flags = [] if pose is not None else ["no_pose"]
     if pose is not None and pose.from_prior:
         flags.append("early_stop_used_pinhole_prior")
 
     # Pose-guided matching on the keypoints still in play, with the last good F.
     if opts.pose_guided and pose is not None and pose.geometry.F is not None:
         start = time.perf_counter()
-        cur0 = torch.from_numpy(kp0_all).to(device)[keep0]
-        cur1 = torch.from_numpy(kp1_all).to(device)[keep1]
-        gate = opts.guided_threshold * max(max(size0), max(size1))
-        matches0, mscores = pose_guided_matches(log_p, cur0, cur1, pose.geometry.F, gate, theta_m,
-                                                opts.guided_renormalize)
-        pairs, scores = _pairs(matches0, mscores)
+        cur0 = torch.from_numpy(feats0.keypoints).to(device)[keep0]
+        cur1 = torch.from_numpy(feats1.keypoints).to(device)[keep1]
+        gate = opts.guided_threshold * max(*feats0.image_size, *feats1.image_size)
+        pairs, scores = _pairs(*pose_guided_matches(log_p, cur0, cur1, pose.geometry.F, gate, theta_m,
+                                                    opts.guided_renormalize))
         trace.append({"stage": "pose_guided", "matches": int(len(pairs)), "time_s": time.perf_counter() - start})
 
     matches = np.stack([keep0.cpu().numpy()[pairs[:, 0]], keep1.cpu().numpy()[pairs[:, 1]]], 1).astype(np.int64)
