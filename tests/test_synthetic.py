@@ -6,9 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from impcli.datasets.cache import build_cache, load_cache
+import json
+
+from impcli.datasets.cache import ConcatPairs, build_cache, load_cache
 from impcli.datasets.groundtruth import ground_truth_matches, interpolate_depth
-from impcli.datasets.synthetic import SyntheticPair, generate_pair
+from impcli.datasets.synthetic import CameraRange, SyntheticPair, generate_pair, rotation_angle
 
 
 @pytest.fixture(scope="module")
@@ -158,3 +160,41 @@ def test_cache_refresh_sees_new_shards(tmp_path, texture_dir):
     assert len(data) == 1
     build_cache(out, 0, 2, max_keypoints=128, texture_dir=texture_dir, shard_size=1, progress=False)
     assert data.refresh() == 1 and len(data) == 2 and data.seeds == [0, 1]
+
+
+def test_camera_range_bounds_the_rotation(texture_dir):
+    narrow = CameraRange(baseline=(0.05, 0.2), max_rotation_deg=12.0)
+    wide = CameraRange(baseline=(0.5, 1.1), max_rotation_deg=60.0)
+    narrow_angles = [np.degrees(rotation_angle(generate_pair(s, texture_dir, cameras=narrow).R)) for s in range(3)]
+    wide_angles = [np.degrees(rotation_angle(generate_pair(s, texture_dir, cameras=wide).R)) for s in range(3)]
+    assert max(narrow_angles) <= 12.0
+    assert max(wide_angles) <= 60.0 and np.mean(wide_angles) > np.mean(narrow_angles)
+    # The default range draws exactly what it drew before the range was configurable.
+    assert np.array_equal(generate_pair(5, texture_dir).image0, generate_pair(5, texture_dir, cameras=CameraRange()).image0)
+
+
+@pytest.mark.parametrize("bad", [dict(baseline=(0.0, 0.5)), dict(baseline=(0.8, 0.4)), dict(max_rotation_deg=0.0)])
+def test_camera_range_rejects_nonsense(bad):
+    with pytest.raises(ValueError):
+        CameraRange(**bad)
+
+
+def test_cache_records_its_camera_range_and_keeps_them_apart(tmp_path, texture_dir):
+    wide = CameraRange(baseline=(0.4, 1.0), max_rotation_deg=60.0)
+    build_cache(tmp_path / "wide", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False, cameras=wide)
+    meta = json.loads((tmp_path / "wide" / "cache.json").read_text())
+    assert meta["baseline"] == [0.4, 1.0] and meta["max_rotation_deg"] == 60.0
+    with pytest.raises(ValueError):  # default cameras into a wide-baseline folder
+        build_cache(tmp_path / "wide", 0, 2, max_keypoints=128, texture_dir=texture_dir, progress=False)
+    build_cache(tmp_path / "default", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False)
+    assert "baseline" not in json.loads((tmp_path / "default" / "cache.json").read_text())
+
+
+def test_concatenated_caches_read_as_one(tmp_path, texture_dir):
+    build_cache(tmp_path / "a", 0, 2, max_keypoints=128, texture_dir=texture_dir, shard_size=1, progress=False)
+    build_cache(tmp_path / "b", 7, 1, max_keypoints=128, texture_dir=texture_dir, progress=False)
+    both = ConcatPairs([load_cache(tmp_path / "a"), load_cache(tmp_path / "b")])
+    assert len(both) == 3
+    assert [int(both[i]["seed"]) for i in range(3)] == [0, 1, 7] and int(both[-1]["seed"]) == 7
+    with pytest.raises(IndexError):
+        both[3]

@@ -179,3 +179,50 @@ def test_imp_train_refuses_a_cache_of_other_features(tiny_cache, tmp_path) -> No
                                       "--features", "superpoint", "--steps", "1"])
     assert result.exit_code == 1
     assert "rootsift features, not superpoint" in result.output and "Traceback" not in result.output
+
+
+def test_trainer_fine_tunes_from_weights(tiny_cache, tmp_path) -> None:
+    pairs = load_cache(tiny_cache / "train")
+    base = Trainer(small_config(tiny_cache, tmp_path / "base", 1), pairs, log=lambda s: None)
+    base.run()
+    start = load_model(tmp_path / "base" / "model.pt")
+
+    # The network comes from the file, whatever the config asked for.
+    cfg = small_config(tiny_cache, tmp_path / "ft", 0)
+    cfg.model = IMPConfig(num_blocks=5)
+    cfg.init_weights = str(tmp_path / "base" / "model.pt")
+    tuned = Trainer(cfg, pairs, log=lambda s: None)
+    assert tuned.cfg.model.num_blocks == 2
+    for (k, a), (_, b) in zip(start.state_dict().items(), tuned.model.state_dict().items()):
+        assert torch.equal(a, b), k
+
+    tuned.cfg.steps = 1
+    tuned.run()
+    assert load_model(tmp_path / "ft" / "model.pt").config.num_blocks == 2
+    assert any(not torch.equal(p, q) for p, q in zip(start.state_dict().values(), tuned.model.state_dict().values()))
+
+
+def test_fine_tuning_from_a_corrupt_file_is_one_clear_error(tiny_cache, tmp_path) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    result = CliRunner().invoke(cli, ["train", "--data", str(tiny_cache / "train"), "--out", str(tmp_path / "r"),
+                                      "--init", str(bad), "--steps", "1", "--threads", "1"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "cannot read matcher weights" in result.output
+
+
+def test_imp_train_reads_several_caches(tiny_cache, tmp_path) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["train", "--data", str(tiny_cache / "train"), "--data", str(tiny_cache / "val"),
+                                      "--out", str(tmp_path / "run"), "--steps", "1", "--batch-size", "1",
+                                      "--keypoints", "128", "--blocks", "2", "--threads", "1"])
+    assert result.exit_code == 0, result.output
+    saved = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert saved["train_dir"] == [str(tiny_cache / "train"), str(tiny_cache / "val")]

@@ -8,8 +8,9 @@ from .common import user_errors
 
 
 @click.command("train")
-@click.option("--data", "train_dir", required=True, type=click.Path(file_okay=False),
-              help="Training cache folder (built with --generate, or by `python -m impcli.datasets.cache`).")
+@click.option("--data", "train_dirs", required=True, multiple=True, type=click.Path(file_okay=False),
+              help="Training cache folder (built with --generate, or by `python -m impcli.datasets.cache`); "
+                   "repeat to train on several caches at once.")
 @click.option("--val", "val_dir", type=click.Path(file_okay=False), default=None,
               help="Validation cache folder: precision / recall per block are logged.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -31,15 +32,18 @@ from .common import user_errors
               help="Keypoints per image in a training sample.")
 @click.option("--blocks", "num_blocks", type=int, default=6, show_default=True, help="Iterative blocks T.")
 @click.option("--lr", type=float, default=3e-4, show_default=True)
+@click.option("--warmup", "warmup_steps", type=int, default=200, show_default=True, help="Steps of linear warm-up.")
+@click.option("--init", "init_weights", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Start from these matcher weights (fine-tuning); the network is theirs, --blocks is ignored.")
 @click.option("--no-pose-loss", is_flag=True, help="Assignment loss only (the ablation).")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda or auto.")
 @click.option("--threads", type=int, default=None, help="CPU threads for torch.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--val-every", type=int, default=500, show_default=True)
 @user_errors
-def train_command(train_dir, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
+def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
                   steps,
-                  batch_size, num_keypoints, num_blocks, lr, no_pose_loss, device, threads, seed, val_every):
+                  batch_size, num_keypoints, num_blocks, lr, warmup_steps, init_weights, no_pose_loss, device, threads, seed, val_every):
     """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
 
     \b
@@ -54,8 +58,8 @@ def train_command(train_dir, val_dir, out_dir, generate, generate_val, textures,
     from ..training.trainer import TrainConfig
 
     cfg = TrainConfig(
-        train_dir=train_dir, val_dir=val_dir, out_dir=out_dir, steps=steps, batch_size=batch_size,
-        num_keypoints=num_keypoints, lr=lr, seed=seed, device=device, threads=threads, val_every=val_every,
+        train_dir=train_dirs[0] if len(train_dirs) == 1 else list(train_dirs), val_dir=val_dir, out_dir=out_dir, steps=steps, batch_size=batch_size,
+        num_keypoints=num_keypoints, lr=lr, warmup_steps=warmup_steps, init_weights=init_weights, seed=seed, device=device, threads=threads, val_every=val_every,
         loss=LossWeights(use_pose=not no_pose_loss),
         model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
     )

@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from .groundtruth import ground_truth_matches
-from .synthetic import TextureBank, generate_pair
+from .synthetic import CameraRange, TextureBank, generate_pair
 
 CACHE_VERSION = 1
 _SHARD_GLOB = "shard_*.npz"
@@ -61,12 +61,16 @@ class CacheSpec:
     extractor: str = "rootsift"
     version: int = CACHE_VERSION
     extractor_weights: str | None = None  # learned extractors (SuperPoint) only
+    cameras: CameraRange = CameraRange()
 
     def to_json(self) -> dict:
         d = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
              "extractor": self.extractor, "version": self.version}
         if self.extractor_weights is not None:
             d["extractor_weights"] = self.extractor_weights
+        if self.cameras != CameraRange():  # written only when set, so older caches still match
+            d["baseline"] = list(self.cameras.baseline)
+            d["max_rotation_deg"] = self.cameras.max_rotation_deg
         return d
 
 
@@ -84,7 +88,7 @@ def _pair_record(seed: int, bank: TextureBank, extractor, spec: CacheSpec) -> di
     from ..io.images import load_image
 
     try:
-        pair = generate_pair(seed, bank, size=spec.size)
+        pair = generate_pair(seed, bank, size=spec.size, cameras=spec.cameras)
     except RuntimeError:
         return None
     f0 = extractor.extract(load_image(pair.image0, resize=None))
@@ -95,7 +99,7 @@ def _pair_record(seed: int, bank: TextureBank, extractor, spec: CacheSpec) -> di
             "R": pair.R, "t": pair.t, "matches": matches, "unmatched0": un0, "unmatched1": un1}
 
 
-def _pack(records: list[dict]) -> dict[str, np.ndarray]:
+def pack_records(records: list[dict]) -> dict[str, np.ndarray]:
     """Concatenate per-pair records into the shard arrays described in the module docstring."""
     out: dict[str, np.ndarray] = {
         "seeds": np.array([r["seed"] for r in records], np.int64),
@@ -135,7 +139,7 @@ def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpe
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
     records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
-    arrays = _pack(records)
+    arrays = pack_records(records)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
@@ -167,8 +171,10 @@ def _check_spec(out_dir: Path, spec: CacheSpec) -> None:
 def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: int = 1, max_keypoints: int = 1024,
                 texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
                 size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
-                extractor_weights: str | Path | None = None) -> list[Path]:
+                extractor_weights: str | Path | None = None, cameras: CameraRange = CameraRange()) -> list[Path]:
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
+
+    ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say).
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
     and an interrupted build resumes where it stopped (existing shards are skipped).
@@ -179,7 +185,8 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     out.mkdir(parents=True, exist_ok=True)
     tex = Path(texture_dir) if texture_dir is not None else default_texture_dir()
     spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
-                     extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None)
+                     extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
+                     cameras=cameras)
     _check_spec(out, spec)
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]
@@ -289,6 +296,27 @@ class CachedPairs:
         return item
 
 
+class ConcatPairs:
+    """Several caches read as one sequence, in order (a default and a wide-baseline set, say)."""
+
+    def __init__(self, parts: list[CachedPairs]):
+        if not parts:
+            raise ValueError("no caches to concatenate")
+        self.parts = list(parts)
+
+    def __len__(self) -> int:
+        return sum(len(p) for p in self.parts)
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        if index < 0:
+            index += len(self)
+        for part in self.parts:
+            if index < len(part):
+                return part[index]
+            index -= len(part)
+        raise IndexError("pair index out of range")
+
+
 def load_cache(root: str | Path, max_shards_in_memory: int | None = None) -> CachedPairs:
     """Open a cache folder built by :func:`build_cache`."""
     return CachedPairs(root, max_shards_in_memory)
@@ -306,9 +334,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shard-size", type=int, default=200)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
+    default = CameraRange()
+    parser.add_argument("--baseline", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(default.baseline),
+                        help="camera distance as a fraction of the distance to the scene (log-uniform)")
+    parser.add_argument("--max-rotation", type=float, default=default.max_rotation_deg, help="degrees")
     args = parser.parse_args(argv)
+    try:
+        cameras = CameraRange(tuple(args.baseline), args.max_rotation)
+    except ValueError as exc:
+        parser.error(str(exc))
     paths = build_cache(args.out, args.start, args.num, workers=args.workers, max_keypoints=args.max_keypoints,
-                        texture_dir=args.textures, shard_size=args.shard_size, size=(args.width, args.height))
+                        texture_dir=args.textures, shard_size=args.shard_size, size=(args.width, args.height),
+                        cameras=cameras)
     print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
     return 0
 

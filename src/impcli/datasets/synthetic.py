@@ -569,6 +569,26 @@ def _random_point_on(rng: np.random.Generator, plane: Plane, shrink: float = 0.8
     return plane.centre + a * plane.half_u * plane.axis_u + b * plane.half_v * plane.axis_v
 
 
+@dataclass(frozen=True)
+class CameraRange:
+    """How far apart the two cameras of a pair are drawn.
+
+    baseline: (low, high) of the camera distance as a fraction of the distance to the
+    looked-at point, drawn log-uniformly; max_rotation_deg: pairs rotated more are re-drawn.
+    The defaults span small to wide baselines; a wide-baseline set raises ``low``.
+    """
+
+    baseline: tuple[float, float] = (0.05, 0.8)
+    max_rotation_deg: float = 45.0
+
+    def __post_init__(self) -> None:
+        low, high = self.baseline
+        if not 0 < low <= high:
+            raise ValueError(f"baseline range must satisfy 0 < low <= high, got {self.baseline}")
+        if not 0 < self.max_rotation_deg <= 180:
+            raise ValueError(f"max_rotation_deg must be in (0, 180], got {self.max_rotation_deg}")
+
+
 def _first_camera_centre(rng: np.random.Generator, scene: Scene) -> np.ndarray:
     if scene.kind == "room":
         lo, hi = scene.bounds
@@ -579,7 +599,8 @@ def _first_camera_centre(rng: np.random.Generator, scene: Scene) -> np.ndarray:
     return rng.normal(0.0, 0.3, 3)
 
 
-def _sample_cameras(rng: np.random.Generator, scene: Scene, w: int, h: int) -> tuple[Camera, Camera] | None:
+def _sample_cameras(rng: np.random.Generator, scene: Scene, w: int, h: int,
+                    cameras: CameraRange = CameraRange()) -> tuple[Camera, Camera] | None:
     c0 = _first_camera_centre(rng, scene)
     if not _valid_centre(scene, c0):
         return None
@@ -594,7 +615,8 @@ def _sample_cameras(rng: np.random.Generator, scene: Scene, w: int, h: int) -> t
     lateral = rng.standard_normal(3)
     lateral -= view * np.dot(lateral, view)
     direction = _unit(_unit(lateral) + view * rng.normal(0.0, 0.4))
-    baseline = dist * math.exp(rng.uniform(math.log(0.05), math.log(0.8)))
+    low, high = cameras.baseline
+    baseline = dist * math.exp(rng.uniform(math.log(low), math.log(high)))
     c1 = c0 + baseline * direction
     if not _valid_centre(scene, c1):
         return None
@@ -604,7 +626,7 @@ def _sample_cameras(rng: np.random.Generator, scene: Scene, w: int, h: int) -> t
     cam0 = Camera(K0, *look_at(c0, target, roll0))
     cam1 = Camera(K1, *look_at(c1, target1, roll1))
     R = cam1.R_w @ cam0.R_w.T
-    if rotation_angle(R) > np.radians(45):
+    if rotation_angle(R) > np.radians(cameras.max_rotation_deg):
         return None
     return cam0, cam1
 
@@ -939,12 +961,13 @@ def _covisible_fraction(inv0, inv1, K0, K1, R, t) -> tuple[float, np.ndarray]:
 
 def generate_pair(seed: int, texture_dir: str | Path | TextureBank | None = None,
                   size: tuple[int, int] = (640, 480), min_overlap: float = 0.3,
-                  kind: str | None = None) -> SyntheticPair:
+                  kind: str | None = None, cameras: CameraRange = CameraRange()) -> SyntheticPair:
     """Render a reproducible synthetic pair: the same seed and texture folder give the same pair.
 
     ``size`` is (width, height). Scenes and cameras are re-drawn until both views are filled,
     at least ``min_overlap`` of each view is covisible and the covisible structure is not a
-    single plane (so F is well defined). ``kind`` forces one of :data:`SCENE_KINDS`.
+    single plane (so F is well defined). ``kind`` forces one of :data:`SCENE_KINDS`;
+    ``cameras`` sets the range of baselines and rotations.
     """
     w, h = size
     bank = texture_dir if isinstance(texture_dir, TextureBank) else TextureBank(texture_dir)
@@ -954,7 +977,7 @@ def generate_pair(seed: int, texture_dir: str | Path | TextureBank | None = None
         builder = {"room": _room_scene, "boxes": _boxes_scene, "floating": _floating_scene}[scene_kind]
         scene = builder(rng, bank, focal_hint=1.1 * w)
         for _ in range(20):
-            cams = _sample_cameras(rng, scene, w, h)
+            cams = _sample_cameras(rng, scene, w, h, cameras)
             if cams is None:
                 continue
             f01, f10, nonplanar = _covisibility(scene, *cams, w, h)

@@ -11,6 +11,16 @@ from .. import ImpError
 from .trainer import Trainer, TrainConfig, config_dict
 
 
+def _open_caches(paths: str | list[str], features: str):
+    """One cache folder, or several read as one (each must hold `features`)."""
+    from ..datasets.cache import ConcatPairs
+
+    if isinstance(paths, (str, Path)):
+        return _open_cache(str(paths), features)
+    parts = [_open_cache(p, features) for p in paths]
+    return parts[0] if len(parts) == 1 else ConcatPairs(parts)
+
+
 def _open_cache(path: str, features: str):
     from ..datasets.cache import load_cache
 
@@ -42,6 +52,8 @@ def run_training(
     from ..datasets.cache import build_cache
 
     if generate:
+        if not isinstance(cfg.train_dir, (str, Path)):
+            raise ImpError("give one training folder to generate data into")
         log(f"building {generate} synthetic training pairs in {cfg.train_dir}")
         build_cache(cfg.train_dir, 0, generate, workers=workers, texture_dir=texture_dir,
                     extractor=cfg.model.features, extractor_weights=feature_weights)
@@ -51,9 +63,9 @@ def run_training(
                     extractor=cfg.model.features, extractor_weights=feature_weights)
     features = cfg.model.features
     val = _open_cache(cfg.val_dir, features) if cfg.val_dir else None
-    _open_cache(cfg.train_dir, features)  # fail early and clearly when there is no data
+    _open_caches(cfg.train_dir, features)  # fail early and clearly when there is no data
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_config.json").write_text(json.dumps({"time": time.time(), **config_dict(cfg)}, indent=1))
-    trainer = Trainer(cfg, lambda: _open_cache(cfg.train_dir, features), val, log=log)
+    trainer = Trainer(cfg, lambda: _open_caches(cfg.train_dir, features), val, log=log)
     return trainer.run()

@@ -5,15 +5,16 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
+from .. import ImpError
 from ..devices import resolve_device
-from ..models.imp import IMP, IMPConfig, save_model
+from ..models.imp import IMP, IMPConfig, load_model, save_model
 from ..models.sinkhorn import mutual_matches
 from .losses import LossWeights, total_loss
 from .sampling import collate, sample_keypoints
@@ -23,7 +24,7 @@ from .sampling import collate, sample_keypoints
 class TrainConfig:
     """A training run. Everything needed to reproduce it is here and in the model config."""
 
-    train_dir: str
+    train_dir: str | list[str]  # one cache folder, or several read as one
     out_dir: str
     val_dir: str | None = None
     steps: int = 6000
@@ -44,6 +45,9 @@ class TrainConfig:
     reload_every: int = 200  # re-list the training cache: it may still be growing
     loss: LossWeights = field(default_factory=LossWeights)
     model: IMPConfig = field(default_factory=IMPConfig)
+    # Weights to start from (fine-tuning); their network config replaces `model`. A run that
+    # resumes from its checkpoint ignores it.
+    init_weights: str | None = None
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
@@ -92,11 +96,24 @@ class Trainer:
         self.log = log
         self.out = Path(cfg.out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.model = IMP(cfg.model).to(self.device)
+        self.model = self._initial_model().to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.step = 0
         self.rng = np.random.default_rng(cfg.seed)
         self._resume()
+
+    def _initial_model(self) -> IMP:
+        if not self.cfg.init_weights:
+            return IMP(self.cfg.model)
+        model = load_model(self.cfg.init_weights)
+        if model.config.features != self.cfg.model.features:
+            raise ImpError(
+                f"{self.cfg.init_weights} was trained on {model.config.features} features, not {self.cfg.model.features}"
+            )
+        # The network is the one in the file; keep the config that is saved with checkpoints true.
+        self.cfg = replace(self.cfg, model=model.config)
+        self.log(f"starting from {self.cfg.init_weights}")
+        return model.train()
 
     # -- checkpoints -------------------------------------------------------------------------
     @property

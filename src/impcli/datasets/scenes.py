@@ -1,0 +1,262 @@
+"""Real training data: images with depth maps and camera poses (MegaDepth-style).
+
+Pairs of real images become a training cache with the same shards as the synthetic one
+(see :mod:`impcli.datasets.cache`), so ``imp train --data`` reads both. Ground-truth matches
+come from depth exactly as for synthetic scenes: reprojection, occlusion test, one-to-one
+within 3 px, unmatched beyond 8 px.
+
+Two layouts are read:
+
+* A scene folder (any RGB-D or SfM + MVS source)::
+
+      scene/
+        cameras.txt   name fx fy cx cy r11 r12 r13 r21 r22 r23 r31 r32 r33 tx ty tz
+                      (world-to-camera: X_cam = R X_world + t; one line per image)
+        pairs.txt     name0 name1        (one pair per line)
+        images/<name>
+        depths/<name stem>.npy | .h5     (z-depth, 0 where unknown; an .h5 holds it as "depth")
+
+* The ``scene_info/*.npz`` files of the D2-Net / LoFTR MegaDepth preprocessing
+  (``image_paths``, ``depth_paths``, ``intrinsics``, ``poses`` and ``pair_infos`` or
+  ``overlap_matrix``), with paths relative to the MegaDepth root.
+
+Lines starting with ``#`` and blank lines are skipped. A depth map of another size than its
+image is resized to it (nearest neighbour: depth must not be blended across edges).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import ImpError
+from .cache import CACHE_VERSION, pack_records, shard_name
+from .groundtruth import ground_truth_matches
+
+PathLike = str | os.PathLike
+
+
+@dataclass(frozen=True)
+class View:
+    """One image of a scene: where its files are and its camera (world-to-camera)."""
+
+    image: Path
+    depth: Path
+    K: np.ndarray  # (3, 3), for the image as stored
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,)
+
+
+@dataclass(frozen=True)
+class ScenePair:
+    name: str
+    view0: View
+    view1: View
+
+    def relative_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """T_0to1 as (R, t): X1 = R X0 + t."""
+        R = self.view1.R @ self.view0.R.T
+        return R, self.view1.t - R @ self.view0.t
+
+
+def _rows(path: Path) -> list[list[str]]:
+    if not path.is_file():
+        raise ImpError(f"missing {path.name} in {path.parent}")
+    return [line.split() for line in path.read_text().splitlines() if line.strip() and not line.lstrip().startswith("#")]
+
+
+def _depth_path(folder: Path, name: str) -> Path:
+    stem = Path(name).with_suffix("")
+    for ext in (".npy", ".h5"):
+        candidate = folder / "depths" / stem.with_suffix(ext)
+        if candidate.is_file():
+            return candidate
+    raise ImpError(f"no depth map for {name} in {folder / 'depths'} (expected {stem}.npy or {stem}.h5)")
+
+
+def read_scene_folder(folder: PathLike) -> list[ScenePair]:
+    """The pairs of a scene folder (layout in the module docstring)."""
+    folder = Path(folder)
+    views: dict[str, View] = {}
+    for i, row in enumerate(_rows(folder / "cameras.txt"), 1):
+        if len(row) != 17:
+            raise ImpError(f"{folder / 'cameras.txt'} line {i}: expected a name and 16 numbers, got {len(row)} fields")
+        try:
+            fx, fy, cx, cy, *rt = map(float, row[1:])
+        except ValueError:
+            raise ImpError(f"{folder / 'cameras.txt'} line {i}: not a number") from None
+        name = row[0]
+        views[name] = View(folder / "images" / name, _depth_path(folder, name),
+                           np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
+                           np.array(rt[:9]).reshape(3, 3), np.array(rt[9:]))
+    pairs = []
+    for i, row in enumerate(_rows(folder / "pairs.txt"), 1):
+        if len(row) < 2:
+            raise ImpError(f"{folder / 'pairs.txt'} line {i}: expected two image names")
+        missing = [n for n in row[:2] if n not in views]
+        if missing:
+            raise ImpError(f"{folder / 'pairs.txt'} line {i}: no camera for {', '.join(missing)} in cameras.txt")
+        pairs.append(ScenePair(f"{folder.name}/{row[0]}-{row[1]}", views[row[0]], views[row[1]]))
+    return pairs
+
+
+def read_scene_info(path: PathLike, root: PathLike, min_overlap: float = 0.1,
+                    max_overlap: float = 0.7) -> list[ScenePair]:
+    """The pairs of one D2-Net / LoFTR MegaDepth ``scene_info`` file whose overlap lies in
+    [min_overlap, max_overlap]; image and depth paths are relative to ``root``."""
+    path, root = Path(path), Path(root)
+    try:
+        info = dict(np.load(path, allow_pickle=True))
+    except Exception as exc:  # numpy raises several types for bad files
+        raise ImpError(f"cannot read scene info {path}: {exc.__class__.__name__}") from None
+    for key in ("image_paths", "depth_paths", "intrinsics", "poses"):
+        if key not in info:
+            raise ImpError(f"{path} is not a MegaDepth scene info file (no {key})")
+    if "pair_infos" in info:
+        candidates = [(int(p[0][0]), int(p[0][1]), float(p[1])) for p in info["pair_infos"]]
+    elif "overlap_matrix" in info:
+        overlap = np.asarray(info["overlap_matrix"], np.float64)
+        i, j = np.nonzero(np.triu(overlap, 1))
+        candidates = [(int(a), int(b), float(overlap[a, b])) for a, b in zip(i, j)]
+    else:
+        raise ImpError(f"{path} has neither pair_infos nor overlap_matrix")
+
+    def view(k: int) -> View:
+        pose = np.asarray(info["poses"][k], np.float64)
+        return View(root / str(info["image_paths"][k]), root / str(info["depth_paths"][k]),
+                    np.asarray(info["intrinsics"][k], np.float64), pose[:3, :3], pose[:3, 3])
+
+    return [ScenePair(f"{path.stem}/{a}-{b}", view(a), view(b))
+            for a, b, overlap in candidates
+            if min_overlap <= overlap <= max_overlap and info["image_paths"][a] is not None
+            and info["image_paths"][b] is not None]
+
+
+def load_depth(path: Path, size: tuple[int, int]) -> np.ndarray:
+    """z-depth as float32 at the image's (width, height); 0 where unknown."""
+    if not path.is_file():
+        raise ImpError(f"depth map not found: {path}")
+    try:
+        if path.suffix == ".h5":
+            import h5py
+
+            with h5py.File(path, "r") as f:
+                depth = np.asarray(f["depth"], np.float32)
+        else:
+            depth = np.load(path).astype(np.float32)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ImpError(f"cannot read depth map {path}: {exc.__class__.__name__}") from None
+    if depth.ndim != 2:
+        raise ImpError(f"depth map {path} has shape {depth.shape}, expected (height, width)")
+    depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+    if (depth.shape[1], depth.shape[0]) != tuple(size):
+        depth = cv2.resize(depth, tuple(int(s) for s in size), interpolation=cv2.INTER_NEAREST)
+    return depth
+
+
+def pair_record(pair: ScenePair, index: int, extractor, resize: int | None) -> dict:
+    """Features of both images and ground truth from depth, as a cache record."""
+    from ..io.images import load_image
+
+    feats, depths = [], []
+    for view in (pair.view0, pair.view1):
+        image = load_image(view.image, resize=resize)
+        f = extractor.extract(image)  # keypoints come back in original pixels
+        feats.append(f)
+        depths.append(load_depth(view.depth, f.image_size))
+    R, t = pair.relative_pose()
+    matches, un0, un1 = ground_truth_matches(feats[0].keypoints, feats[1].keypoints, depths[0], depths[1],
+                                             pair.view0.K, pair.view1.K, R, t)
+    return {"seed": index, "kind": pair.name.split("/")[0][:16], "f0": feats[0], "f1": feats[1],
+            "K0": pair.view0.K, "K1": pair.view1.K, "R": R, "t": t,
+            "matches": matches, "unmatched0": un0, "unmatched1": un1}
+
+
+def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str = "rootsift",
+                      max_keypoints: int = 1024, resize: int | None = 640, shard_size: int = 200,
+                      feature_weights: PathLike | None = None, progress: bool = True) -> list[Path]:
+    """Write training shards for real pairs; shards that exist are kept (the build resumes).
+
+    A pair whose files cannot be read is skipped with a message, not fatal: large real
+    datasets always hold a few broken files.
+    """
+    import json
+
+    from ..features import get_extractor
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = {"source": "scenes", "max_keypoints": int(max_keypoints), "resize": resize, "extractor": features,
+            "version": CACHE_VERSION}
+    meta = out / "cache.json"
+    if meta.exists() and json.loads(meta.read_text()) != spec:
+        raise ImpError(f"{out} holds a cache built with {json.loads(meta.read_text())}, not {spec}; use another folder")
+    meta.write_text(json.dumps(spec, indent=2))
+    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights)
+    paths, t0 = [], time.perf_counter()
+    for first in range(0, len(pairs), shard_size):
+        count = min(shard_size, len(pairs) - first)
+        path = out / shard_name(first, count)
+        paths.append(path)
+        if path.exists():
+            continue
+        records = []
+        for index in range(first, first + count):
+            try:
+                records.append(pair_record(pairs[index], index, extractor, resize))
+            except ImpError as exc:
+                print(f"skipped {pairs[index].name}: {exc}", file=sys.stderr)
+        if not records:
+            paths.pop()
+            continue
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **pack_records(records))
+        os.replace(tmp, path)
+        if progress:
+            done = first + count
+            print(f"{path.name}: {len(records)} pairs, {done}/{len(pairs)} done, "
+                  f"{done / (time.perf_counter() - t0):.2f} pairs/s", file=sys.stderr, flush=True)
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m impcli.datasets.scenes",
+        description="Build a training cache from real images with depth and poses (MegaDepth-style).")
+    parser.add_argument("source", help="a scene folder, or a MegaDepth scene_info .npz (then give --root)")
+    parser.add_argument("out", help="cache folder")
+    parser.add_argument("--root", default=None, help="MegaDepth root the scene_info paths are relative to")
+    parser.add_argument("--min-overlap", type=float, default=0.1)
+    parser.add_argument("--max-overlap", type=float, default=0.7)
+    parser.add_argument("--features", default="rootsift", choices=["rootsift", "superpoint"])
+    parser.add_argument("--feature-weights", default=None, help="SuperPoint weights file")
+    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--resize", type=int, default=640, help="long side for extraction (0: full size)")
+    args = parser.parse_args(argv)
+    try:
+        source = Path(args.source)
+        if source.is_dir():
+            pairs = read_scene_folder(source)
+        else:
+            pairs = read_scene_info(source, args.root or source.parent, args.min_overlap, args.max_overlap)
+        if not pairs:
+            raise ImpError(f"no pairs in {source}")
+        paths = build_scene_cache(args.out, pairs, args.features, args.max_keypoints, args.resize or None,
+                                  feature_weights=args.feature_weights)
+    except ImpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
