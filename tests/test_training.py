@@ -215,14 +215,18 @@ def test_fine_tuning_from_a_corrupt_file_is_one_clear_error(tiny_cache, tmp_path
     assert "cannot read matcher weights" in result.output
 
 
-def test_imp_train_reads_several_caches(tiny_cache, tmp_path) -> None:
+def test_imp_train_fine_tunes_on_several_caches(tiny_cache, tmp_path) -> None:
     from click.testing import CliRunner
 
     from impcli.cli.main import cli
 
+    Trainer(small_config(tiny_cache, tmp_path / "base", 1), load_cache(tiny_cache / "train"), log=lambda s: None).run()
     result = CliRunner().invoke(cli, ["train", "--data", str(tiny_cache / "train"), "--data", str(tiny_cache / "val"),
                                       "--out", str(tmp_path / "run"), "--steps", "1", "--batch-size", "1",
-                                      "--keypoints", "128", "--blocks", "2", "--threads", "1"])
+                                      "--keypoints", "128", "--threads", "1", "--init", str(tmp_path / "base" / "model.pt"),
+                                      "--lr", "1e-4", "--warmup", "5", "--decay-start", "0.5"])
     assert result.exit_code == 0, result.output
+    assert "starting from" in result.output
     saved = json.loads((tmp_path / "run" / "train_config.json").read_text())
     assert saved["train_dir"] == [str(tiny_cache / "train"), str(tiny_cache / "val")]
+    assert saved["warmup_steps"] == 5 and saved["decay_start"] == 0.5 and saved["model"]["num_blocks"] == 2

@@ -33,6 +33,8 @@ from .common import user_errors
 @click.option("--blocks", "num_blocks", type=int, default=6, show_default=True, help="Iterative blocks T.")
 @click.option("--lr", type=float, default=3e-4, show_default=True)
 @click.option("--warmup", "warmup_steps", type=int, default=200, show_default=True, help="Steps of linear warm-up.")
+@click.option("--decay-start", type=float, default=0.7, show_default=True,
+              help="Fraction of the steps after which the rate decays (cosine) to a tenth.")
 @click.option("--init", "init_weights", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Start from these matcher weights (fine-tuning); the network is theirs, --blocks is ignored.")
 @click.option("--no-pose-loss", is_flag=True, help="Assignment loss only (the ablation).")
@@ -42,13 +44,15 @@ from .common import user_errors
 @click.option("--val-every", type=int, default=500, show_default=True)
 @user_errors
 def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
-                  steps,
-                  batch_size, num_keypoints, num_blocks, lr, warmup_steps, init_weights, no_pose_loss, device, threads, seed, val_every):
+                  steps, batch_size, num_keypoints, num_blocks, lr, warmup_steps, decay_start, init_weights,
+                  no_pose_loss, device, threads, seed, val_every):
     """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
 
     \b
     Example (build 4000 synthetic pairs, then train):
       imp train --data cache/train --val cache/val --generate 4000 --generate-val 200 --out runs/imp
+    Fine-tuning on two caches:
+      imp train --data cache/train --data cache/wide --init weights/imp_rootsift.pt --out runs/ft --lr 1e-4
     The weights to ship are OUT/model.pt (copy to weights/imp_<features>.pt).
     For SuperPoint, give your own superpoint_v1.pth with --feature-weights.
     """
@@ -58,8 +62,9 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
     from ..training.trainer import TrainConfig
 
     cfg = TrainConfig(
-        train_dir=train_dirs[0] if len(train_dirs) == 1 else list(train_dirs), val_dir=val_dir, out_dir=out_dir, steps=steps, batch_size=batch_size,
-        num_keypoints=num_keypoints, lr=lr, warmup_steps=warmup_steps, init_weights=init_weights, seed=seed, device=device, threads=threads, val_every=val_every,
+        train_dir=train_dirs[0] if len(train_dirs) == 1 else list(train_dirs), val_dir=val_dir, out_dir=out_dir,
+        steps=steps, batch_size=batch_size, num_keypoints=num_keypoints, lr=lr, warmup_steps=warmup_steps, decay_start=decay_start,
+        init_weights=init_weights, seed=seed, device=device, threads=threads, val_every=val_every,
         loss=LossWeights(use_pose=not no_pose_loss),
         model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
     )

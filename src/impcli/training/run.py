@@ -66,6 +66,7 @@ def run_training(
     _open_caches(cfg.train_dir, features)  # fail early and clearly when there is no data
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "train_config.json").write_text(json.dumps({"time": time.time(), **config_dict(cfg)}, indent=1))
     trainer = Trainer(cfg, lambda: _open_caches(cfg.train_dir, features), val, log=log)
+    # The trainer's config: with init_weights, the network is the one in that file.
+    (out / "train_config.json").write_text(json.dumps({"time": time.time(), **config_dict(trainer.cfg)}, indent=1))
     return trainer.run()
