@@ -230,3 +230,18 @@ def test_imp_train_fine_tunes_on_several_caches(tiny_cache, tmp_path) -> None:
     saved = json.loads((tmp_path / "run" / "train_config.json").read_text())
     assert saved["train_dir"] == [str(tiny_cache / "train"), str(tiny_cache / "val")]
     assert saved["warmup_steps"] == 5 and saved["decay_start"] == 0.5 and saved["model"]["num_blocks"] == 2
+
+
+def test_grouping_by_size_keeps_batches_as_large_as_their_first_pair(tmp_path) -> None:
+    # Half the pairs are small: without grouping, most batches of 4 are cut to 150 keypoints.
+    pairs = [fake_pair(n0=150 if i % 2 else 400, n1=150 if i % 2 else 400, matches=60, seed=i) for i in range(40)]
+    sizes = {}
+    for grouped in (False, True):
+        cfg = TrainConfig(train_dir="unused", out_dir=str(tmp_path / str(grouped)), batch_size=4, num_keypoints=300,
+                          threads=1, model=IMPConfig(num_blocks=1), group_by_size=grouped)
+        trainer = Trainer(cfg, pairs, log=lambda s: None)
+        rng = np.random.default_rng(0)
+        sizes[grouped] = [trainer._batch(pairs, rng)["keypoints0"].shape[1] for _ in range(40)]
+    assert set(sizes[True]) <= {150, 300} and set(sizes[False]) <= {150, 300}
+    # A batch whose first pair is large stays at the cap (300); without grouping few do.
+    assert sizes[True].count(300) >= 15 and sizes[False].count(300) <= 6

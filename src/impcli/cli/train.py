@@ -38,6 +38,8 @@ from .common import user_errors
 @click.option("--init", "init_weights", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Start from these matcher weights (fine-tuning); the network is theirs, --blocks is ignored.")
 @click.option("--no-pose-loss", is_flag=True, help="Assignment loss only (the ablation).")
+@click.option("--group-by-size", is_flag=True,
+              help="Batch pairs of similar keypoint counts, so samples are not cut to the smallest pair.")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda or auto.")
 @click.option("--threads", type=int, default=None, help="CPU threads for torch.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -45,7 +47,7 @@ from .common import user_errors
 @user_errors
 def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
                   steps, batch_size, num_keypoints, num_blocks, lr, warmup_steps, decay_start, init_weights,
-                  no_pose_loss, device, threads, seed, val_every):
+                  no_pose_loss, group_by_size, device, threads, seed, val_every):
     """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
 
     \b
@@ -65,7 +67,7 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
         train_dir=train_dirs[0] if len(train_dirs) == 1 else list(train_dirs), val_dir=val_dir, out_dir=out_dir,
         steps=steps, batch_size=batch_size, num_keypoints=num_keypoints, lr=lr, warmup_steps=warmup_steps, decay_start=decay_start,
         init_weights=init_weights, seed=seed, device=device, threads=threads, val_every=val_every,
-        loss=LossWeights(use_pose=not no_pose_loss),
+        loss=LossWeights(use_pose=not no_pose_loss), group_by_size=group_by_size,
         model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
     )
     path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,

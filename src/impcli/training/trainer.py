@@ -43,6 +43,10 @@ class TrainConfig:
     val_every: int = 500
     val_pairs: int = 100
     reload_every: int = 200  # re-list the training cache: it may still be growing
+    # Fill a batch with pairs holding at least as many keypoints as its first pair, so samples
+    # keep the counts the data has instead of the smallest of the batch (the shipped weights
+    # were trained without it).
+    group_by_size: bool = False
     loss: LossWeights = field(default_factory=LossWeights)
     model: IMPConfig = field(default_factory=IMPConfig)
     # Weights to start from (fine-tuning); their network config replaces `model`. A run that
@@ -150,13 +154,23 @@ class Trainer:
     def _batch(self, pairs, rng: np.random.Generator) -> dict:
         """batch_size pairs with the same number of keypoints: num_keypoints, or fewer when a
         chosen pair has fewer (low-texture scenes matter, indoor scenes look like them)."""
-        chosen = []
+        chosen: list[dict] = []
+        target = self.cfg.min_keypoints
+        draws = 0
         while len(chosen) < self.cfg.batch_size:
             pair = pairs[int(rng.integers(len(pairs)))]
-            n = min(len(pair["keypoints0"]), len(pair["keypoints1"]))
-            if n >= self.cfg.min_keypoints and len(pair["matches"]) >= 16:
-                chosen.append(pair)
-        size = min(self.cfg.num_keypoints, *(min(len(p["keypoints0"]), len(p["keypoints1"])) for p in chosen))
+            n = _keypoint_count(pair)
+            if n < self.cfg.min_keypoints or len(pair["matches"]) < 16:
+                continue
+            draws += 1
+            # With grouping, later pairs must hold the first one's count (capped); after many
+            # misses any valid pair is taken, so a batch always fills.
+            if self.cfg.group_by_size and chosen and n < target and draws < 50 * self.cfg.batch_size:
+                continue
+            if not chosen:
+                target = min(self.cfg.num_keypoints, n)
+            chosen.append(pair)
+        size = min(self.cfg.num_keypoints, *(_keypoint_count(p) for p in chosen))
         samples = [sample_keypoints(p, size, rng) for p in chosen]
         return collate([s for s in samples if s is not None], self.device)
 
@@ -237,6 +251,10 @@ class Trainer:
     def export(self, path: Path) -> None:
         meta = {"train_config": config_dict(self.cfg), "step": self.step}
         save_model(self.model, path, meta)
+
+
+def _keypoint_count(pair: dict) -> int:
+    return min(len(pair["keypoints0"]), len(pair["keypoints1"]))
 
 
 def config_dict(cfg: TrainConfig) -> dict:
