@@ -93,10 +93,15 @@ def _pair_record(seed: int, bank: TextureBank, extractor, spec: CacheSpec) -> di
         return None
     f0 = extractor.extract(load_image(pair.image0, resize=None))
     f1 = extractor.extract(load_image(pair.image1, resize=None))
-    matches, un0, un1 = ground_truth_matches(f0.keypoints, f1.keypoints, pair.depth0, pair.depth1,
-                                             pair.K0, pair.K1, pair.R, pair.t)
-    return {"seed": seed, "kind": pair.scene_kind, "f0": f0, "f1": f1, "K0": pair.K0, "K1": pair.K1,
-            "R": pair.R, "t": pair.t, "matches": matches, "unmatched0": un0, "unmatched1": un1}
+    return record_from_views(seed, pair.scene_kind, f0, f1, pair.depth0, pair.depth1, pair.K0, pair.K1, pair.R, pair.t)
+
+
+def record_from_views(seed: int, kind: str, f0, f1, depth0: np.ndarray, depth1: np.ndarray, K0: np.ndarray,
+                      K1: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict:
+    """A cache record: both views' features and their ground truth from depth ((R, t) = T_0to1)."""
+    matches, un0, un1 = ground_truth_matches(f0.keypoints, f1.keypoints, depth0, depth1, K0, K1, R, t)
+    return {"seed": seed, "kind": kind, "f0": f0, "f1": f1, "K0": K0, "K1": K1, "R": R, "t": t,
+            "matches": matches, "unmatched0": un0, "unmatched1": un1}
 
 
 def pack_records(records: list[dict]) -> dict[str, np.ndarray]:
@@ -139,15 +144,21 @@ def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpe
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
     records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
+    arrays = write_shard(path, records)
+    n0 = np.diff(arrays["offsets0"])
+    return {"path": str(path), "skipped": False, "pairs": len(records), "seconds": time.perf_counter() - t0,
+            "mean_keypoints": float(n0.mean()) if len(n0) else 0.0,
+            "mean_matches": float(np.diff(arrays["match_offsets"]).mean()) if len(records) else 0.0}
+
+
+def write_shard(path: Path, records: list[dict]) -> dict[str, np.ndarray]:
+    """Pack records and write them to `path` through a temporary file (no half shards)."""
     arrays = pack_records(records)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
     os.replace(tmp, path)
-    n0 = np.diff(arrays["offsets0"])
-    return {"path": str(path), "skipped": False, "pairs": len(records), "seconds": time.perf_counter() - t0,
-            "mean_keypoints": float(n0.mean()) if len(n0) else 0.0,
-            "mean_matches": float(np.diff(arrays["match_offsets"]).mean()) if len(records) else 0.0}
+    return arrays
 
 
 def _build_shard_task(args: tuple) -> dict:
@@ -156,15 +167,16 @@ def _build_shard_task(args: tuple) -> dict:
     return build_shard(*args)
 
 
-def _check_spec(out_dir: Path, spec: CacheSpec) -> None:
+def check_spec(out_dir: Path, spec: dict) -> None:
+    """Record what a cache folder is made of (cache.json), or refuse a folder made otherwise."""
     meta = out_dir / "cache.json"
     if meta.exists():
         old = json.loads(meta.read_text())
-        if old != spec.to_json():
-            raise ValueError(f"{out_dir} holds a cache built with {old}, not {spec.to_json()}; use another folder")
+        if old != spec:
+            raise ValueError(f"{out_dir} holds a cache built with {old}, not {spec}; use another folder")
     else:
         tmp = meta.with_name(meta.name + ".tmp")
-        tmp.write_text(json.dumps(spec.to_json(), indent=2))
+        tmp.write_text(json.dumps(spec, indent=2))
         os.replace(tmp, meta)
 
 
@@ -187,7 +199,7 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
                      cameras=cameras)
-    _check_spec(out, spec)
+    check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]
     t0 = time.perf_counter()

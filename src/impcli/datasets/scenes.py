@@ -12,7 +12,7 @@ Two layouts are read:
       scene/
         cameras.txt   name fx fy cx cy r11 r12 r13 r21 r22 r23 r31 r32 r33 tx ty tz
                       (world-to-camera: X_cam = R X_world + t; one line per image)
-        pairs.txt     name0 name1        (one pair per line)
+        pairs.txt     name0 name1        (one pair per line; any layout of impcli.io.pairs)
         images/<name>
         depths/<name stem>.npy | .h5     (z-depth, 0 where unknown; an .h5 holds it as "depth")
 
@@ -37,8 +37,8 @@ import cv2
 import numpy as np
 
 from .. import ImpError
-from .cache import CACHE_VERSION, pack_records, shard_name
-from .groundtruth import ground_truth_matches
+from ..io.pairs import read_pairs
+from .cache import CACHE_VERSION, check_spec, record_from_views, shard_name, write_shard
 
 PathLike = str | os.PathLike
 
@@ -66,10 +66,16 @@ class ScenePair:
         return R, self.view1.t - R @ self.view0.t
 
 
-def _rows(path: Path) -> list[list[str]]:
+def _require(path: Path) -> Path:
     if not path.is_file():
         raise ImpError(f"missing {path.name} in {path.parent}")
-    return [line.split() for line in path.read_text().splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    return path
+
+
+def _rows(path: Path) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of each line that is not blank or a comment."""
+    lines = _require(path).read_text().splitlines()
+    return [(i, line.split()) for i, line in enumerate(lines, 1) if line.strip() and not line.lstrip().startswith("#")]
 
 
 def _depth_path(folder: Path, name: str) -> Path:
@@ -85,7 +91,7 @@ def read_scene_folder(folder: PathLike) -> list[ScenePair]:
     """The pairs of a scene folder (layout in the module docstring)."""
     folder = Path(folder)
     views: dict[str, View] = {}
-    for i, row in enumerate(_rows(folder / "cameras.txt"), 1):
+    for i, row in _rows(folder / "cameras.txt"):
         if len(row) != 17:
             raise ImpError(f"{folder / 'cameras.txt'} line {i}: expected a name and 16 numbers, got {len(row)} fields")
         try:
@@ -97,13 +103,11 @@ def read_scene_folder(folder: PathLike) -> list[ScenePair]:
                            np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
                            np.array(rt[:9]).reshape(3, 3), np.array(rt[9:]))
     pairs = []
-    for i, row in enumerate(_rows(folder / "pairs.txt"), 1):
-        if len(row) < 2:
-            raise ImpError(f"{folder / 'pairs.txt'} line {i}: expected two image names")
-        missing = [n for n in row[:2] if n not in views]
+    for entry in read_pairs(_require(folder / "pairs.txt")):
+        missing = [n for n in entry.names if n not in views]
         if missing:
-            raise ImpError(f"{folder / 'pairs.txt'} line {i}: no camera for {', '.join(missing)} in cameras.txt")
-        pairs.append(ScenePair(f"{folder.name}/{row[0]}-{row[1]}", views[row[0]], views[row[1]]))
+            raise ImpError(f"{folder / 'pairs.txt'} line {entry.line}: no camera for {', '.join(missing)} in cameras.txt")
+        pairs.append(ScenePair(f"{folder.name}/{entry.name0}-{entry.name1}", views[entry.name0], views[entry.name1]))
     return pairs
 
 
@@ -172,11 +176,8 @@ def pair_record(pair: ScenePair, index: int, extractor, resize: int | None) -> d
         feats.append(f)
         depths.append(load_depth(view.depth, f.image_size))
     R, t = pair.relative_pose()
-    matches, un0, un1 = ground_truth_matches(feats[0].keypoints, feats[1].keypoints, depths[0], depths[1],
-                                             pair.view0.K, pair.view1.K, R, t)
-    return {"seed": index, "kind": pair.name.split("/")[0][:16], "f0": feats[0], "f1": feats[1],
-            "K0": pair.view0.K, "K1": pair.view1.K, "R": R, "t": t,
-            "matches": matches, "unmatched0": un0, "unmatched1": un1}
+    return record_from_views(index, pair.name.split("/")[0][:16], feats[0], feats[1], depths[0], depths[1],
+                             pair.view0.K, pair.view1.K, R, t)
 
 
 def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str = "rootsift",
@@ -187,18 +188,16 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
     A pair whose files cannot be read is skipped with a message, not fatal: large real
     datasets always hold a few broken files.
     """
-    import json
-
     from ..features import get_extractor
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     spec = {"source": "scenes", "max_keypoints": int(max_keypoints), "resize": resize, "extractor": features,
             "version": CACHE_VERSION}
-    meta = out / "cache.json"
-    if meta.exists() and json.loads(meta.read_text()) != spec:
-        raise ImpError(f"{out} holds a cache built with {json.loads(meta.read_text())}, not {spec}; use another folder")
-    meta.write_text(json.dumps(spec, indent=2))
+    try:
+        check_spec(out, spec)
+    except ValueError as exc:
+        raise ImpError(str(exc)) from None
     extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights)
     paths, t0 = [], time.perf_counter()
     for first in range(0, len(pairs), shard_size):
@@ -216,10 +215,7 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
         if not records:
             paths.pop()
             continue
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **pack_records(records))
-        os.replace(tmp, path)
+        write_shard(path, records)
         if progress:
             done = first + count
             print(f"{path.name}: {len(records)} pairs, {done}/{len(pairs)} done, "
