@@ -87,7 +87,7 @@ class MethodSpec:
         return self.base in LEARNED
 
 
-def _parse_value(text: str) -> Any:
+def parse_value(text: str) -> Any:
     """'true' / 'false' / 'none', an int, a float, or the text itself."""
     lowered = text.strip().lower()
     if lowered in ("true", "false"):
@@ -123,7 +123,7 @@ def parse_method(spec: Union[str, tuple[str, dict[str, Any]], MethodSpec]) -> Me
             key, sep, value = assignment.partition("=")
             if not sep or not key.strip():
                 raise ImpError(f"method {spec!r}: expected option=value, got {assignment!r}")
-            options[key.strip()] = _parse_value(value)
+            options[key.strip()] = parse_value(value)
     elif isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[1], dict):
         name, options = str(spec[0]), dict(spec[1])
         base = str(options.pop("mode", name))

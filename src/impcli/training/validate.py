@@ -66,16 +66,10 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
 
 
 def _parse_option(text: str) -> tuple[str, object]:
+    from ..evaluation.evaluate import parse_value
+
     key, _, value = text.partition("=")
-    lowered = value.strip().lower()
-    if lowered in ("true", "false"):
-        return key.strip(), lowered == "true"
-    for cast in (int, float):
-        try:
-            return key.strip(), cast(value)
-        except ValueError:
-            pass
-    return key.strip(), value
+    return key.strip(), parse_value(value)
 
 
 def main(argv: list[str] | None = None) -> int:
