@@ -9,8 +9,9 @@ import pytest
 import json
 
 from impcli.datasets.cache import ConcatPairs, build_cache, load_cache
+from impcli.datasets.cache import main as cache_main
 from impcli.datasets.groundtruth import ground_truth_matches, interpolate_depth
-from impcli.datasets.synthetic import CameraRange, SyntheticPair, generate_pair, rotation_angle
+from impcli.datasets.synthetic import CameraRange, SyntheticPair, TextureBank, generate_pair, rotation_angle
 
 
 @pytest.fixture(scope="module")
@@ -198,3 +199,54 @@ def test_concatenated_caches_read_as_one(tmp_path, texture_dir):
     assert [int(both[i]["seed"]) for i in range(3)] == [0, 1, 7] and int(both[-1]["seed"]) == 7
     with pytest.raises(IndexError):
         both[3]
+
+
+def test_repeated_pattern_is_a_grid_of_copies(texture_dir):
+    tex = TextureBank(texture_dir).repeated_crop(np.random.default_rng(3))
+    h, w = tex.shape[:2]
+    assert tex.dtype == np.float32 and 0.0 <= tex.min() and tex.max() <= 1.0
+    # Shifted by one cell (w / columns) the pattern nearly matches itself; by half a cell it does not.
+    def shifted(s: int) -> float:
+        return float(np.abs(tex - np.roll(tex, s, axis=1)).mean())
+
+    typical = float(np.median([shifted(s) for s in range(8, w - 8)]))
+    cell = min((w // n for n in range(3, 9) if w % n == 0), key=shifted)
+    assert shifted(cell) < 0.6 * typical
+    assert shifted(cell + cell // 2) > 0.8 * typical
+
+
+def _nearest_other_descriptor(image: np.ndarray) -> float:
+    d = _features(image, 512).descriptors
+    dist = np.linalg.norm(d[:, None] - d[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    return float(np.median(dist.min(axis=1)))
+
+
+def test_repeated_surfaces_make_descriptors_ambiguous(texture_dir):
+    # What the option is for: many keypoints have a near-copy elsewhere in the same view.
+    plain = TextureBank(texture_dir)
+    repeated = TextureBank(texture_dir, repeated=1.0)
+    for seed in (1, 2):
+        a = generate_pair(seed, plain, kind="room").image0
+        b = generate_pair(seed, repeated, kind="room").image0
+        assert _nearest_other_descriptor(b) < 0.8 * _nearest_other_descriptor(a)
+
+
+def test_repeated_off_draws_what_it_drew_before(texture_dir):
+    default = generate_pair(4, texture_dir)
+    assert np.array_equal(default.image0, generate_pair(4, TextureBank(texture_dir, repeated=0.0)).image0)
+    assert not np.array_equal(default.image0, generate_pair(4, TextureBank(texture_dir, repeated=1.0)).image0)
+    with pytest.raises(ValueError):
+        TextureBank(texture_dir, repeated=1.5)
+
+
+def test_cache_records_repeated_surfaces_and_keeps_them_apart(tmp_path, texture_dir):
+    build_cache(tmp_path / "rep", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False, repeated=0.5)
+    assert json.loads((tmp_path / "rep" / "cache.json").read_text())["repeated"] == 0.5
+    with pytest.raises(ValueError):  # plain surfaces into a repeated-pattern folder
+        build_cache(tmp_path / "rep", 0, 2, max_keypoints=128, texture_dir=texture_dir, progress=False)
+    with pytest.raises(ValueError):
+        build_cache(tmp_path / "bad", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False, repeated=-0.1)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit):  # the command line says so in one line
+        cache_main([str(tmp_path / "bad"), "--repeated", "2"])

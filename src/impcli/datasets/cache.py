@@ -62,6 +62,7 @@ class CacheSpec:
     version: int = CACHE_VERSION
     extractor_weights: str | None = None  # learned extractors (SuperPoint) only
     cameras: CameraRange = CameraRange()
+    repeated: float = 0.0  # probability of a repeated-pattern surface (TextureBank.repeated)
 
     def to_json(self) -> dict:
         d = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
@@ -71,6 +72,8 @@ class CacheSpec:
         if self.cameras != CameraRange():  # written only when set, so older caches still match
             d["baseline"] = list(self.cameras.baseline)
             d["max_rotation_deg"] = self.cameras.max_rotation_deg
+        if self.repeated > 0.0:
+            d["repeated"] = self.repeated
         return d
 
 
@@ -139,7 +142,7 @@ def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpe
     if path.exists():
         return {"path": str(path), "skipped": True, "pairs": 0}
     t0 = time.perf_counter()
-    bank = TextureBank(spec.texture_dir)
+    bank = TextureBank(spec.texture_dir, repeated=spec.repeated)
     extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights)
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
@@ -183,22 +186,26 @@ def check_spec(out_dir: Path, spec: dict) -> None:
 def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: int = 1, max_keypoints: int = 1024,
                 texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
                 size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
-                extractor_weights: str | Path | None = None, cameras: CameraRange = CameraRange()) -> list[Path]:
+                extractor_weights: str | Path | None = None, cameras: CameraRange = CameraRange(),
+                repeated: float = 0.0) -> list[Path]:
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
 
-    ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say).
+    ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say);
+    ``repeated`` the probability that a surface carries a repeated pattern (facades, tiles).
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
     and an interrupted build resumes where it stopped (existing shards are skipped).
     """
     from .synthetic import default_texture_dir
 
+    if not 0.0 <= repeated <= 1.0:
+        raise ValueError(f"repeated must be a probability in [0, 1], got {repeated}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tex = Path(texture_dir) if texture_dir is not None else default_texture_dir()
     spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
-                     cameras=cameras)
+                     cameras=cameras, repeated=float(repeated))
     check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]
@@ -350,14 +357,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(default.baseline),
                         help="camera distance as a fraction of the distance to the scene (log-uniform)")
     parser.add_argument("--max-rotation", type=float, default=default.max_rotation_deg, help="degrees")
+    parser.add_argument("--repeated", type=float, default=0.0,
+                        help="probability that a surface carries a repeated pattern (facade windows, tiles)")
     args = parser.parse_args(argv)
+    if not 0.0 <= args.repeated <= 1.0:
+        parser.error(f"--repeated must be a probability in [0, 1], got {args.repeated}")
     try:
         cameras = CameraRange(tuple(args.baseline), args.max_rotation)
     except ValueError as exc:
         parser.error(str(exc))
     paths = build_cache(args.out, args.start, args.num, workers=args.workers, max_keypoints=args.max_keypoints,
                         texture_dir=args.textures, shard_size=args.shard_size, size=(args.width, args.height),
-                        cameras=cameras)
+                        cameras=cameras, repeated=args.repeated)
     print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
     return 0
 

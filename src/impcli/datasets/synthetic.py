@@ -198,7 +198,10 @@ class TextureBank:
     random generator passed to each call (the file list is sorted).
     """
 
-    def __init__(self, folder: str | Path | None = None, cache_size: int = 256):
+    def __init__(self, folder: str | Path | None = None, cache_size: int = 256, repeated: float = 0.0):
+        if not 0.0 <= repeated <= 1.0:
+            raise ValueError(f"repeated must be a probability in [0, 1], got {repeated}")
+        self.repeated = float(repeated)
         self.folder = Path(folder) if folder is not None else default_texture_dir()
         exts = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
         self.files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in exts) if self.folder.is_dir() else []
@@ -236,8 +239,40 @@ class TextureBank:
             crop = crop[:, ::-1]
         return np.ascontiguousarray(crop)
 
+    def repeated_crop(self, rng: np.random.Generator) -> np.ndarray:
+        """A grid of near-copies of one small photo crop on a plain ground, float32 in [0, 1].
+
+        Windows on a facade, prints on tiles, one product along a shelf: every copy gives
+        nearly the same descriptor, so only the geometry of the scene can tell them apart.
+        The grid is periodic (gaps on both sides of a cell), so it tiles with BORDER_WRAP.
+        """
+        ew = int(rng.integers(24, 97))
+        eh = int(np.clip(ew * math.exp(rng.uniform(-0.5, 0.5)), 20, 128))
+        element = cv2.resize(self.photo_crop(rng), (ew, eh), interpolation=cv2.INTER_AREA)
+        cw = ew + max(2, int(ew * rng.uniform(0.15, 0.9)))
+        ch = eh + max(2, int(eh * rng.uniform(0.15, 0.9)))
+        nx, ny = int(rng.integers(3, 9)), int(rng.integers(2, 7))
+        h, w = ch * ny, cw * nx
+        img = np.broadcast_to(_random_colour(rng), (h, w, 3)).astype(np.float32)
+        x0, y0 = (cw - ew) // 2, (ch - eh) // 2
+        for j in range(ny):
+            for i in range(nx):
+                gain = 1.0 + rng.uniform(-0.05, 0.05)  # copies are alike, not pixel-identical
+                dx, dy = rng.integers(-1, 2, 2)
+                y, x = j * ch + y0 + int(dy), i * cw + x0 + int(dx)
+                img[y : y + eh, x : x + ew] = element * gain
+        img *= 1.0 + rng.uniform(0.01, 0.05) * _periodic_noise(rng, h, w, 1.5)[..., None]
+        img += rng.uniform(0.003, 0.012) * _periodic_noise(rng, h, w, 0.3)[..., None]
+        return np.clip(img, 0.0, 1.0)
+
     def sample(self, rng: np.random.Generator, p_procedural: float) -> Texture:
-        """A photograph crop, or with probability ``p_procedural`` an indoor-like surface."""
+        """A photograph crop, or with probability ``p_procedural`` an indoor-like surface.
+
+        With probability ``self.repeated`` (0 unless asked, which leaves the draws of older
+        caches unchanged) the surface is a repeated pattern instead (:meth:`repeated_crop`).
+        """
+        if self.repeated > 0.0 and rng.random() < self.repeated:
+            return Texture(self.repeated_crop(rng), cv2.BORDER_WRAP)
         if rng.random() >= p_procedural:
             return Texture(self.photo_crop(rng), cv2.BORDER_REFLECT_101)
         kind = rng.choice(["flat", "tiles", "bricks", "stripes", "checker", "blurred", "lowcontrast"],
