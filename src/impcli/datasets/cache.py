@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from .groundtruth import ground_truth_matches
-from .synthetic import CameraRange, TextureBank, generate_pair
+from .synthetic import CameraRange, TextureBank, generate_pair, repeated_probability
 
 CACHE_VERSION = 1
 _SHARD_GLOB = "shard_*.npz"
@@ -198,14 +198,13 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     """
     from .synthetic import default_texture_dir
 
-    if not 0.0 <= repeated <= 1.0:
-        raise ValueError(f"repeated must be a probability in [0, 1], got {repeated}")
+    repeated = repeated_probability(repeated)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tex = Path(texture_dir) if texture_dir is not None else default_texture_dir()
     spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
-                     cameras=cameras, repeated=float(repeated))
+                     cameras=cameras, repeated=repeated)
     check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]
@@ -360,15 +359,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeated", type=float, default=0.0,
                         help="probability that a surface carries a repeated pattern (facade windows, tiles)")
     args = parser.parse_args(argv)
-    if not 0.0 <= args.repeated <= 1.0:
-        parser.error(f"--repeated must be a probability in [0, 1], got {args.repeated}")
     try:
         cameras = CameraRange(tuple(args.baseline), args.max_rotation)
+        repeated = repeated_probability(args.repeated)
     except ValueError as exc:
         parser.error(str(exc))
     paths = build_cache(args.out, args.start, args.num, workers=args.workers, max_keypoints=args.max_keypoints,
                         texture_dir=args.textures, shard_size=args.shard_size, size=(args.width, args.height),
-                        cameras=cameras, repeated=args.repeated)
+                        cameras=cameras, repeated=repeated)
     print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
     return 0
 

@@ -191,6 +191,13 @@ class Scene:
 # --------------------------------------------------------------------------------------
 
 
+def repeated_probability(p: float) -> float:
+    """``p`` as a float; ValueError unless it is a probability (``TextureBank.repeated``)."""
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"repeated must be a probability in [0, 1], got {p}")
+    return float(p)
+
+
 class TextureBank:
     """Random texture crops from a folder of photographs, plus procedural surfaces.
 
@@ -199,9 +206,7 @@ class TextureBank:
     """
 
     def __init__(self, folder: str | Path | None = None, cache_size: int = 256, repeated: float = 0.0):
-        if not 0.0 <= repeated <= 1.0:
-            raise ValueError(f"repeated must be a probability in [0, 1], got {repeated}")
-        self.repeated = float(repeated)
+        self.repeated = repeated_probability(repeated)
         self.folder = Path(folder) if folder is not None else default_texture_dir()
         exts = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
         self.files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in exts) if self.folder.is_dir() else []
