@@ -1,5 +1,5 @@
-"""Shared fixtures. Trained weights do not exist in the test environment, so CLI tests use a
-small, seeded, randomly initialised IMP network saved like real weights."""
+"""Shared fixtures. CLI tests use a small, seeded, randomly initialised IMP network saved like
+real weights: fast, and independent of the shipped weights."""
 
 from __future__ import annotations
 

@@ -245,3 +245,41 @@ def test_grouping_by_size_keeps_batches_as_large_as_their_first_pair(tmp_path) -
     assert set(sizes[True]) <= {150, 300} and set(sizes[False]) <= {150, 300}
     # A batch whose first pair is large stays at the cap (300); without grouping few do.
     assert sizes[True].count(300) >= 15 and sizes[False].count(300) <= 6
+
+
+def test_held_out_validation_scores_blocks_at_the_matchers_threshold(tiny_cache, random_weights) -> None:
+    from impcli.training.validate import validate
+
+    val = str(tiny_cache / "val")
+    base = validate(str(random_weights), val, num_pairs=5, threads=1)
+    assert base["pairs"] == 2  # the cache has 2 pairs
+    assert len(base["precision_per_block"]) == len(base["recall_per_block"]) == 3
+    auc = base["pose_auc_5_10_20"]
+    assert 0.0 <= auc[0] <= auc[1] <= auc[2] <= 1.0
+
+    # A stricter threshold reaches the per-block metrics too: fewer ground-truth matches found.
+    strict = validate(str(random_weights), val, num_pairs=2, threads=1, match_threshold=0.9)
+    assert sum(strict["recall_per_block"]) < sum(base["recall_per_block"])
+
+    # No probability exceeds 1: no matches, no pose, every pair a failure; skipped metrics are absent.
+    none = validate(str(random_weights), val, num_pairs=2, threads=1, blocks=False, match_threshold=1.0)
+    assert "precision_per_block" not in none and "recall_per_block" not in none
+    assert none["pose_failures"] == 2 and none["pose_auc_5_10_20"] == [0.0, 0.0, 0.0]
+
+
+def test_held_out_validation_command_reports_bad_input_in_one_line(tiny_cache, random_weights, tmp_path,
+                                                                   capsys) -> None:
+    from impcli.training.validate import main
+
+    val = str(tiny_cache / "val")
+    cases = [
+        ([str(tmp_path / "missing.pt"), "--val", val], "matcher weights not found"),
+        ([str(random_weights), "--val", str(tmp_path / "empty")], "no cache shards"),
+        ([str(random_weights), "--val", val, "--option", "colour=red"], "unknown matcher option colour"),
+        ([str(random_weights), "--val", val, "--option", "mode=fast"], "unknown mode 'fast'"),
+        ([str(random_weights), "--val", val, "--pairs", "0"], "at least 1"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        captured = capsys.readouterr()
+        assert captured.out == "" and captured.err.count("\n") == 1 and message in captured.err, captured.err

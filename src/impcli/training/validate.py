@@ -3,8 +3,9 @@
     python -m impcli.training.validate WEIGHTS.pt --val CACHE_DIR [--pairs 200]
 
 Per block: precision and recall of the mutual matches against the depth ground truth
-(all keypoints of each pair, up to the cache's count). Pose: the full test-time procedure
-(Matcher.match_features with the true intrinsics), AUC of the max(R, t) error at 5/10/20 deg.
+(all keypoints of each pair, up to the cache's count), at the match threshold the matcher
+uses. Pose: the full test-time procedure (Matcher.match_features with the true intrinsics),
+AUC of the max(R, t) error at 5/10/20 deg; a pair without a pose counts as an infinite error.
 """
 
 from __future__ import annotations
@@ -16,9 +17,12 @@ import sys
 import numpy as np
 import torch
 
+from .. import ImpError
+
 
 def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | None = None, blocks: bool = True,
              **options) -> dict:
+    """Score `weights` on the first `num_pairs` pairs of the cache `val_dir`; options go to Matcher."""
     from ..datasets.cache import load_cache
     from ..features.base import Features
     from ..geometry.metrics import pose_auc
@@ -28,12 +32,21 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     from .sampling import collate, sample_keypoints
     from .trainer import block_precision_recall
 
+    _check_options(options)
+    if num_pairs < 1:
+        raise ImpError("the number of validation pairs must be at least 1")
     if threads:
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     model = load_model(weights)
     matcher = Matcher(model=model, resize=None, **options)
-    pairs = load_cache(val_dir)
+    # Block metrics at the threshold the matcher applies, so that an option changes both.
+    theta_m = matcher.options.match_threshold
+    theta_m = model.config.match_threshold if theta_m is None else theta_m
+    try:
+        pairs = load_cache(val_dir)
+    except FileNotFoundError as exc:
+        raise ImpError(str(exc)) from None
     rng = np.random.default_rng(0)
     correct = predicted = total = 0
     errors = []
@@ -48,7 +61,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
         if sample is not None and blocks:
             batch = collate([sample])
             with torch.no_grad():
-                c, p, t = block_precision_recall(model(batch), batch, model.config.match_threshold)
+                c, p, t = block_precision_recall(model(batch), batch, theta_m)
             correct, predicted, total = correct + c, predicted + p, total + t
         f0 = Features(pair["keypoints0"], pair["scores0"], pair["descriptors0"], tuple(pair["image_size0"]))
         f1 = Features(pair["keypoints1"], pair["scores1"], pair["descriptors1"], tuple(pair["image_size1"]))
@@ -57,12 +70,25 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
             errors.append(np.inf)
         else:
             errors.append(max(angle_error_rotation(r.R, pair["R"]), angle_error_translation(r.t, pair["t"])))
-    return {
-        "pairs": n,
-        "precision_per_block": (np.asarray(correct) / np.maximum(predicted, 1)).round(4).tolist(),
-        "recall_per_block": (np.asarray(correct) / np.maximum(total, 1)).round(4).tolist(),
-        "pose_auc_5_10_20": [round(a, 4) for a in pose_auc(errors, [5, 10, 20])],
-    }
+    report: dict = {"pairs": n}
+    if blocks:
+        report["precision_per_block"] = (np.asarray(correct) / np.maximum(predicted, 1)).round(4).tolist()
+        report["recall_per_block"] = (np.asarray(correct) / np.maximum(total, 1)).round(4).tolist()
+    report["pose_auc_5_10_20"] = [round(a, 4) for a in pose_auc(errors, [5, 10, 20])]
+    report["pose_failures"] = int(np.sum(~np.isfinite(errors)))
+    return report
+
+
+def _check_options(options: dict) -> None:
+    """Unknown Matcher options are one clear error, not a TypeError from deep inside."""
+    from dataclasses import fields
+
+    from ..pipeline.options import MatcherOptions
+
+    known = {f.name for f in fields(MatcherOptions)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ImpError(f"unknown matcher option {', '.join(unknown)}; choose from {', '.join(sorted(known))}")
 
 
 def _parse_option(text: str) -> tuple[str, object]:
@@ -83,8 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-blocks", action="store_true", help="skip the per-block precision / recall")
     args = parser.parse_args(argv)
     options = dict(_parse_option(o) for o in args.option)
-    print(json.dumps(validate(args.weights, args.val, args.pairs, args.threads, blocks=not args.no_blocks,
-                              **options), indent=1))
+    try:
+        report = validate(args.weights, args.val, args.pairs, args.threads, blocks=not args.no_blocks, **options)
+    except ImpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report, indent=1))
     return 0
 
 
