@@ -156,3 +156,6 @@ def test_options_are_validated() -> None:
         Matcher(model=untrained(2), mode="fast")
     with pytest.raises(ImpError, match="features"):
         Matcher(model=untrained(2), features="superpoint")
+    # A misspelt option is an ImpError that names it, not a TypeError from the dataclass.
+    with pytest.raises(ImpError, match="unknown matcher option erly_stop"):
+        Matcher(model=untrained(2), erly_stop=False)

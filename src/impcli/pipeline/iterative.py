@@ -123,7 +123,7 @@ def run_loop(
     """Blocks until the pose converges (or the last block), then pose-guided matching."""
     device = next(model.parameters()).device
     cfg = model.config
-    theta_m = cfg.match_threshold if opts.match_threshold is None else opts.match_threshold
+    theta_m = opts.theta_m(cfg.match_threshold)
     num_blocks = min(opts.num_blocks or cfg.num_blocks, cfg.num_blocks)
     images = _Images(feats0, feats1, K0, K1)
     ransac_px = ransac_threshold_px(feats0.image_size, feats1.image_size, opts.ransac_threshold)

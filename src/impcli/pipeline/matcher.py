@@ -68,6 +68,7 @@ class Matcher:
         model: IMP | None = None,
         **options: Any,
     ):
+        MatcherOptions.check_names(options)
         self.options = MatcherOptions(
             features=features, mode=mode, max_keypoints=max_keypoints, resize=resize, device=device,
             threads=threads, **options,

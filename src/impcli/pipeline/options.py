@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from .. import ImpError
@@ -58,6 +58,18 @@ class MatcherOptions:
             raise ImpError("pool_candidates must be 'matchability' or 'best_match'")
         if self.first_pose_block < 1:
             raise ImpError("first_pose_block must be at least 1")
+
+    @classmethod
+    def check_names(cls, names) -> None:
+        """ImpError naming any of `names` that is not an option (not a TypeError from __init__)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(names) - known)
+        if unknown:
+            raise ImpError(f"unknown matcher option {', '.join(unknown)}; choose from {', '.join(sorted(known))}")
+
+    def theta_m(self, model_threshold: float) -> float:
+        """The match threshold in force: this option's, or else the model's."""
+        return model_threshold if self.match_threshold is None else self.match_threshold
 
     @property
     def use_pooling(self) -> bool:

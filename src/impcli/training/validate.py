@@ -32,7 +32,6 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     from .sampling import collate, sample_keypoints
     from .trainer import block_precision_recall
 
-    _check_options(options)
     if num_pairs < 1:
         raise ImpError("the number of validation pairs must be at least 1")
     if threads:
@@ -41,8 +40,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     model = load_model(weights)
     matcher = Matcher(model=model, resize=None, **options)
     # Block metrics at the threshold the matcher applies, so that an option changes both.
-    theta_m = matcher.options.match_threshold
-    theta_m = model.config.match_threshold if theta_m is None else theta_m
+    theta_m = matcher.options.theta_m(model.config.match_threshold)
     try:
         pairs = load_cache(val_dir)
     except FileNotFoundError as exc:
@@ -77,18 +75,6 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     report["pose_auc_5_10_20"] = [round(a, 4) for a in pose_auc(errors, [5, 10, 20])]
     report["pose_failures"] = int(np.sum(~np.isfinite(errors)))
     return report
-
-
-def _check_options(options: dict) -> None:
-    """Unknown Matcher options are one clear error, not a TypeError from deep inside."""
-    from dataclasses import fields
-
-    from ..pipeline.options import MatcherOptions
-
-    known = {f.name for f in fields(MatcherOptions)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise ImpError(f"unknown matcher option {', '.join(unknown)}; choose from {', '.join(sorted(known))}")
 
 
 def _parse_option(text: str) -> tuple[str, object]:
