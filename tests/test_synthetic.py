@@ -174,7 +174,32 @@ def test_camera_range_bounds_the_rotation(texture_dir):
     assert np.array_equal(generate_pair(5, texture_dir).image0, generate_pair(5, texture_dir, cameras=CameraRange()).image0)
 
 
-@pytest.mark.parametrize("bad", [dict(baseline=(0.0, 0.5)), dict(baseline=(0.8, 0.4)), dict(max_rotation_deg=0.0)])
+def _looked_at_point_in_view1(pair: SyntheticPair) -> np.ndarray:
+    """Where the point on camera 0's optical axis lands in view 1, in pixels."""
+    c = pair.K0[:2, 2]
+    z = float(interpolate_depth(pair.depth0, c[None])[0][0])
+    X1 = pair.R @ (z * np.linalg.solve(pair.K0, np.append(c, 1.0))) + pair.t
+    x1 = pair.K1 @ X1
+    return x1[:2] / x1[2]
+
+
+def test_gaze_offset_moves_the_common_structure_across_the_image(texture_dir):
+    # Both cameras aim at the same point: it sits on both principal points (unless a nearer
+    # plane hides it from camera 0). A gaze offset aims the second camera elsewhere, so the
+    # shared point, and the overlap with it, moves across view 1.
+    seeds, size = range(4), (320, 240)
+    same = [generate_pair(s, texture_dir, size=size, kind="floating", cameras=CameraRange(gaze_offset=0.0))
+            for s in seeds]
+    moved = [generate_pair(s, texture_dir, size=size, kind="floating", cameras=CameraRange(gaze_offset=0.5))
+             for s in seeds]
+    shift_same = [np.linalg.norm(_looked_at_point_in_view1(p) - p.K1[:2, 2]) for p in same]
+    shift_moved = [np.linalg.norm(_looked_at_point_in_view1(p) - p.K1[:2, 2]) for p in moved]
+    assert sum(d < 1.0 for d in shift_same) >= 2
+    assert not any(d < 1.0 for d in shift_moved) and np.median(shift_moved) > 0.1 * size[0]
+
+
+@pytest.mark.parametrize("bad", [{"baseline": (0.0, 0.5)}, {"baseline": (0.8, 0.4)}, {"max_rotation_deg": 0.0},
+                                 {"gaze_offset": -0.1}, {"gaze_offset": 1.5}])
 def test_camera_range_rejects_nonsense(bad):
     with pytest.raises(ValueError):
         CameraRange(**bad)
@@ -189,6 +214,14 @@ def test_cache_records_its_camera_range_and_keeps_them_apart(tmp_path, texture_d
         build_cache(tmp_path / "wide", 0, 2, max_keypoints=128, texture_dir=texture_dir, progress=False)
     build_cache(tmp_path / "default", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False)
     assert "baseline" not in json.loads((tmp_path / "default" / "cache.json").read_text())
+    assert "gaze_offset" not in meta  # caches built before the offset was configurable still match
+    cache_main([str(tmp_path / "shifted"), "--start", "0", "--num", "1", "--max-keypoints", "128", "--textures",
+                str(texture_dir), "--baseline", "0.4", "1.0", "--max-rotation", "60", "--gaze-offset", "0.4"])
+    assert json.loads((tmp_path / "shifted" / "cache.json").read_text())["gaze_offset"] == 0.4
+    with pytest.raises(ValueError):  # same baselines, other gaze offset
+        build_cache(tmp_path / "shifted", 0, 2, max_keypoints=128, texture_dir=texture_dir, progress=False, cameras=wide)
+    with pytest.raises(SystemExit):
+        cache_main([str(tmp_path / "bad"), "--gaze-offset", "-1"])
 
 
 def test_concatenated_caches_read_as_one(tmp_path, texture_dir):

@@ -72,6 +72,8 @@ class CacheSpec:
         if self.cameras != CameraRange():  # written only when set, so older caches still match
             d["baseline"] = list(self.cameras.baseline)
             d["max_rotation_deg"] = self.cameras.max_rotation_deg
+            if self.cameras.gaze_offset != CameraRange().gaze_offset:
+                d["gaze_offset"] = self.cameras.gaze_offset
         if self.repeated > 0.0:
             d["repeated"] = self.repeated
         return d
@@ -356,11 +358,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(default.baseline),
                         help="camera distance as a fraction of the distance to the scene (log-uniform)")
     parser.add_argument("--max-rotation", type=float, default=default.max_rotation_deg, help="degrees")
+    parser.add_argument("--gaze-offset", type=float, default=default.gaze_offset,
+                        help="spread of the second camera's looked-at point, as a fraction of the distance "
+                             "(larger: the common structure moves further across the image)")
     parser.add_argument("--repeated", type=float, default=0.0,
                         help="probability that a surface carries a repeated pattern (facade windows, tiles)")
     args = parser.parse_args(argv)
     try:
-        cameras = CameraRange(tuple(args.baseline), args.max_rotation)
+        cameras = CameraRange(tuple(args.baseline), args.max_rotation, args.gaze_offset)
         repeated = repeated_probability(args.repeated)
     except ValueError as exc:
         parser.error(str(exc))

@@ -614,12 +614,17 @@ class CameraRange:
     """How far apart the two cameras of a pair are drawn.
 
     baseline: (low, high) of the camera distance as a fraction of the distance to the
-    looked-at point, drawn log-uniformly; max_rotation_deg: pairs rotated more are re-drawn.
+    looked-at point, drawn log-uniformly; max_rotation_deg: pairs rotated more are re-drawn;
+    gaze_offset: spread (standard deviation per axis, as a fraction of that distance) of the
+    point the second camera looks at around the first camera's. It sets how far the common
+    structure moves across the image between the views: real wide-baseline pairs often show
+    it near one border in one view and near the other border in the other.
     The defaults span small to wide baselines; a wide-baseline set raises ``low``.
     """
 
     baseline: tuple[float, float] = (0.05, 0.8)
     max_rotation_deg: float = 45.0
+    gaze_offset: float = 0.08
 
     def __post_init__(self) -> None:
         low, high = self.baseline
@@ -627,6 +632,8 @@ class CameraRange:
             raise ValueError(f"baseline range must satisfy 0 < low <= high, got {self.baseline}")
         if not 0 < self.max_rotation_deg <= 180:
             raise ValueError(f"max_rotation_deg must be in (0, 180], got {self.max_rotation_deg}")
+        if not 0 <= self.gaze_offset <= 1:
+            raise ValueError(f"gaze_offset must be in [0, 1], got {self.gaze_offset}")
 
 
 def _first_camera_centre(rng: np.random.Generator, scene: Scene) -> np.ndarray:
@@ -660,7 +667,7 @@ def _sample_cameras(rng: np.random.Generator, scene: Scene, w: int, h: int,
     c1 = c0 + baseline * direction
     if not _valid_centre(scene, c1):
         return None
-    target1 = target + rng.normal(0.0, 0.08 * dist, 3)
+    target1 = target + rng.normal(0.0, cameras.gaze_offset * dist, 3)
     roll0 = float(np.clip(rng.normal(0.0, np.radians(8)), -np.radians(25), np.radians(25)))
     roll1 = roll0 + float(np.clip(rng.normal(0.0, np.radians(12)), -np.radians(30), np.radians(30)))
     cam0 = Camera(K0, *look_at(c0, target, roll0))
