@@ -65,13 +65,18 @@ def _reproject_pixels(p: SyntheticPair, step: int = 7):
     x0 = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
     z0, ok0 = interpolate_depth(p.depth0, x0)
     x0, z0 = x0[ok0], z0[ok0]
+    x1, z1 = _to_view1(p, x0, z0)
+    z1_seen, ok1 = interpolate_depth(p.depth1, x1)
+    keep = ok1 & (z1 > 0)
+    return x0[keep], x1[keep], z1[keep], z1_seen[keep]
+
+
+def _to_view1(p: SyntheticPair, x0: np.ndarray, z0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) of view 0 at depths z0, projected by the true pose: view-1 pixels and depths."""
     X0 = np.concatenate([x0, np.ones((len(x0), 1))], axis=1) @ np.linalg.inv(p.K0).T * z0[:, None]
     X1 = X0 @ p.R.T + p.t
     proj = X1 @ p.K1.T
-    x1 = proj[:, :2] / proj[:, 2:3]
-    z1_seen, ok1 = interpolate_depth(p.depth1, x1)
-    keep = ok1 & (X1[:, 2] > 0)
-    return x0[keep], x1[keep], X1[keep, 2], z1_seen[keep]
+    return proj[:, :2] / proj[:, 2:3], X1[:, 2]
 
 
 def test_depth_is_consistent_with_pose(pairs):
@@ -174,26 +179,24 @@ def test_camera_range_bounds_the_rotation(texture_dir):
     assert np.array_equal(generate_pair(5, texture_dir).image0, generate_pair(5, texture_dir, cameras=CameraRange()).image0)
 
 
-def _looked_at_point_in_view1(pair: SyntheticPair) -> np.ndarray:
-    """Where the point on camera 0's optical axis lands in view 1, in pixels."""
-    c = pair.K0[:2, 2]
-    z = float(interpolate_depth(pair.depth0, c[None])[0][0])
-    X1 = pair.R @ (z * np.linalg.solve(pair.K0, np.append(c, 1.0))) + pair.t
-    x1 = pair.K1 @ X1
-    return x1[:2] / x1[2]
-
-
 def test_gaze_offset_moves_the_common_structure_across_the_image(texture_dir):
     # Both cameras aim at the same point: it sits on both principal points (unless a nearer
     # plane hides it from camera 0). A gaze offset aims the second camera elsewhere, so the
     # shared point, and the overlap with it, moves across view 1.
-    seeds, size = range(4), (320, 240)
-    same = [generate_pair(s, texture_dir, size=size, kind="floating", cameras=CameraRange(gaze_offset=0.0))
-            for s in seeds]
-    moved = [generate_pair(s, texture_dir, size=size, kind="floating", cameras=CameraRange(gaze_offset=0.5))
-             for s in seeds]
-    shift_same = [np.linalg.norm(_looked_at_point_in_view1(p) - p.K1[:2, 2]) for p in same]
-    shift_moved = [np.linalg.norm(_looked_at_point_in_view1(p) - p.K1[:2, 2]) for p in moved]
+    size = (320, 240)
+
+    def shifts(gaze_offset: float) -> list[float]:
+        """Per seed: how far camera 0's looked-at point lands from view 1's principal point."""
+        out = []
+        for seed in range(4):
+            p = generate_pair(seed, texture_dir, size=size, kind="floating",
+                              cameras=CameraRange(gaze_offset=gaze_offset))
+            centre = p.K0[:2, 2][None]
+            x1, _ = _to_view1(p, centre, interpolate_depth(p.depth0, centre)[0])
+            out.append(float(np.linalg.norm(x1[0] - p.K1[:2, 2])))
+        return out
+
+    shift_same, shift_moved = shifts(0.0), shifts(0.5)
     assert sum(d < 1.0 for d in shift_same) >= 2
     assert not any(d < 1.0 for d in shift_moved) and np.median(shift_moved) > 0.1 * size[0]
 
