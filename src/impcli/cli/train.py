@@ -40,6 +40,11 @@ from .common import user_errors
 @click.option("--no-pose-loss", is_flag=True, help="Assignment loss only (the ablation).")
 @click.option("--group-by-size", is_flag=True,
               help="Batch pairs of similar keypoint counts, so samples are not cut to the smallest pair.")
+@click.option("--crop", "crop_probability", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Fraction of training pairs whose views are cropped to random windows, so the overlap "
+                   "moves around the images (breaks a position prior of synthetic cameras).")
+@click.option("--crop-min", "crop_min_fraction", type=click.FloatRange(0, 1, min_open=True), default=0.6,
+              show_default=True, help="Smallest crop window, as a fraction of the image side.")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda or auto.")
 @click.option("--threads", type=int, default=None, help="CPU threads for torch.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -47,7 +52,7 @@ from .common import user_errors
 @user_errors
 def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
                   steps, batch_size, num_keypoints, num_blocks, lr, warmup_steps, decay_start, init_weights,
-                  no_pose_loss, group_by_size, device, threads, seed, val_every):
+                  no_pose_loss, group_by_size, crop_probability, crop_min_fraction, device, threads, seed, val_every):
     """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
 
     \b
@@ -68,6 +73,7 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
         steps=steps, batch_size=batch_size, num_keypoints=num_keypoints, lr=lr, warmup_steps=warmup_steps, decay_start=decay_start,
         init_weights=init_weights, seed=seed, device=device, threads=threads, val_every=val_every,
         loss=LossWeights(use_pose=not no_pose_loss), group_by_size=group_by_size,
+        crop_probability=crop_probability, crop_min_fraction=crop_min_fraction,
         model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
     )
     path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,

@@ -16,6 +16,7 @@ from .. import ImpError
 from ..devices import resolve_device
 from ..models.imp import IMP, IMPConfig, load_model, save_model
 from ..models.sinkhorn import mutual_matches
+from .augment import random_crop
 from .losses import LossWeights, total_loss
 from .sampling import collate, sample_keypoints
 
@@ -47,6 +48,10 @@ class TrainConfig:
     # keep the counts the data has instead of the smallest of the batch (the shipped weights
     # were trained without it).
     group_by_size: bool = False
+    # Crop each view of this fraction of the training pairs to a random window of
+    # crop_min_fraction..1 of its side (impcli.training.augment). 0 draws exactly as before.
+    crop_probability: float = 0.0
+    crop_min_fraction: float = 0.6
     loss: LossWeights = field(default_factory=LossWeights)
     model: IMPConfig = field(default_factory=IMPConfig)
     # Weights to start from (fine-tuning); their network config replaces `model`. A run that
@@ -158,7 +163,7 @@ class Trainer:
         target = self.cfg.min_keypoints
         draws = 0
         while len(chosen) < self.cfg.batch_size:
-            pair = pairs[int(rng.integers(len(pairs)))]
+            pair = self._maybe_crop(pairs[int(rng.integers(len(pairs)))], rng)
             n = _keypoint_count(pair)
             if n < self.cfg.min_keypoints or len(pair["matches"]) < 16:
                 continue
@@ -173,6 +178,16 @@ class Trainer:
         size = min(self.cfg.num_keypoints, *(_keypoint_count(p) for p in chosen))
         samples = [sample_keypoints(p, size, rng) for p in chosen]
         return collate([s for s in samples if s is not None], self.device)
+
+    def _maybe_crop(self, pair: dict, rng: np.random.Generator) -> dict:
+        """The pair, cropped with probability crop_probability; uncropped when the crop leaves
+        too few keypoints or matches to train on."""
+        if self.cfg.crop_probability <= 0 or rng.random() >= self.cfg.crop_probability:
+            return pair
+        cropped = random_crop(pair, self.cfg.crop_min_fraction, rng)
+        if _keypoint_count(cropped) < self.cfg.min_keypoints or len(cropped["matches"]) < 16:
+            return pair
+        return cropped
 
     def _forward(self, batch: dict) -> list[torch.Tensor]:
         if self.device.type == "cuda":
