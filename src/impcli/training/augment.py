@@ -20,11 +20,9 @@ def crop_view(pair: dict[str, np.ndarray], view: int, window: np.ndarray) -> dic
     new_index[keep] = np.arange(len(keep))
 
     out = dict(pair)
-    for key in ("keypoints", "scores", "descriptors", "unmatched"):
+    for key in ("scores", "descriptors", "unmatched"):
         out[f"{key}{view}"] = pair[f"{key}{view}"][keep]
-    out[f"keypoints{view}"] = (out[f"keypoints{view}"] - np.array([x, y], np.float32)).astype(
-        pair[f"keypoints{view}"].dtype
-    )
+    out[f"keypoints{view}"] = kpts[keep] - np.array([x, y], kpts.dtype)
     out[f"image_size{view}"] = np.array([w, h], dtype=np.asarray(pair[f"image_size{view}"]).dtype)
     K = np.array(pair[f"K{view}"], np.float64)
     K[0, 2] -= x

@@ -164,9 +164,9 @@ class Trainer:
         draws = 0
         while len(chosen) < self.cfg.batch_size:
             pair = self._maybe_crop(pairs[int(rng.integers(len(pairs)))], rng)
-            n = _keypoint_count(pair)
-            if n < self.cfg.min_keypoints or len(pair["matches"]) < 16:
+            if not self._trainable(pair):
                 continue
+            n = _keypoint_count(pair)
             draws += 1
             # With grouping, later pairs must hold the first one's count (capped); after many
             # misses any valid pair is taken, so a batch always fills.
@@ -185,9 +185,11 @@ class Trainer:
         if self.cfg.crop_probability <= 0 or rng.random() >= self.cfg.crop_probability:
             return pair
         cropped = random_crop(pair, self.cfg.crop_min_fraction, rng)
-        if _keypoint_count(cropped) < self.cfg.min_keypoints or len(cropped["matches"]) < 16:
-            return pair
-        return cropped
+        return cropped if self._trainable(cropped) else pair
+
+    def _trainable(self, pair: dict) -> bool:
+        """Enough keypoints in both images and enough GT matches to learn from."""
+        return _keypoint_count(pair) >= self.cfg.min_keypoints and len(pair["matches"]) >= 16
 
     def _forward(self, batch: dict) -> list[torch.Tensor]:
         if self.device.type == "cuda":
