@@ -52,6 +52,57 @@ def test_early_stop_triggers_on_an_easy_pair_not_before_block_three(image0, warp
     assert len([it for it in full.iterations if "block" in it]) == 6
 
 
+def test_early_stop_waits_for_a_pose_with_enough_inliers(image0, warped) -> None:
+    opts = {"model": untrained(6), "max_keypoints": 512, "resize": 640}
+    stopped = Matcher(**opts).match(image0, warped)
+    blocks = [it for it in stopped.iterations if "block" in it]
+    assert len(blocks) < 6
+    # The same pair, the same converging poses, but none has this many inliers: no stop.
+    needed = max(it.get("inliers", 0) for it in blocks) + 1
+    full = Matcher(min_stop_inliers=needed, **opts).match(image0, warped)
+    assert len([it for it in full.iterations if "block" in it]) == 6
+
+
+def _scripted(monkeypatch, inliers: list[int]) -> list[np.ndarray]:
+    """Block estimates with these inlier counts (distinct F each); returns the F list and
+    records the F that pose-guided matching receives in it, last."""
+    from impcli.pipeline import iterative
+    from impcli.pipeline.geometry import PoseEstimate
+    from impcli.robust import TwoViewGeometry
+
+    Fs = [np.diag([1.0, 1.0, float(i + 2)]) for i in range(len(inliers))]
+    calls = iter(range(len(inliers)))
+
+    def estimate(self, pairs, keep0, keep1, ransac_px, confidence):
+        i = next(calls)
+        mask = np.zeros(max(inliers) + 5, bool)
+        mask[: inliers[i]] = True
+        # R changes by 10 deg each block: never converged.
+        R = cv2.Rodrigues(np.array([0.0, np.deg2rad(10.0 * i), 0.0]))[0]
+        return PoseEstimate(TwoViewGeometry(mask, F=Fs[i]), R, np.array([1.0, 0, 0]), from_prior=False)
+
+    seen: list[np.ndarray] = []
+    real = iterative.pose_guided_matches
+
+    def guided(log_p, k0, k1, F, *args, **kwargs):
+        seen.append(F)
+        return real(log_p, k0, k1, F, *args, **kwargs)
+
+    monkeypatch.setattr(iterative._Images, "estimate", estimate)
+    monkeypatch.setattr(iterative, "pose_guided_matches", guided)
+    return Fs, seen
+
+
+@pytest.mark.parametrize("guide_with, expected", [("last", 3), ("most_inliers", 1)])
+def test_pose_guided_matching_gates_with_the_chosen_block_estimate(monkeypatch, image0, warped, guide_with,
+                                                                    expected) -> None:
+    # Blocks 3..6 estimate poses with 20, 60, 35 and 25 inliers.
+    Fs, seen = _scripted(monkeypatch, [20, 60, 35, 25])
+    r = Matcher(model=untrained(6), max_keypoints=256, resize=640, guide_with=guide_with).match(image0, warped)
+    assert len(seen) == 1 and np.array_equal(seen[0], Fs[expected])
+    assert r.iterations[-1]["stage"] == "pose_guided" and r.iterations[-1]["gated_by_block"] == expected + 3
+
+
 def test_matches_follow_the_true_homography(image0, warped) -> None:
     r = Matcher(model=untrained(4), max_keypoints=512, resize=640).match(image0, warped)
     x0 = r.keypoints0[r.matches[:, 0]]
@@ -157,5 +208,9 @@ def test_options_are_validated() -> None:
     with pytest.raises(ImpError, match="features"):
         Matcher(model=untrained(2), features="superpoint")
     # A misspelt option is an ImpError that names it, not a TypeError from the dataclass.
+    with pytest.raises(ImpError, match="guide_with"):
+        Matcher(model=untrained(2), guide_with="first")
+    with pytest.raises(ImpError, match="min_stop_inliers"):
+        Matcher(model=untrained(2), min_stop_inliers=-1)
     with pytest.raises(ImpError, match="unknown matcher option erly_stop"):
         Matcher(model=untrained(2), erly_stop=False)

@@ -84,7 +84,17 @@ def _pose_has_converged(previous: PoseEstimate | None, estimate: PoseEstimate, o
         return False
     d_rot, d_trans = pose_change(previous.R, previous.t, estimate.R, estimate.t)
     entry["pose_change_deg"] = float(max(d_rot, d_trans))
-    return opts.early_stop and max(d_rot, d_trans) < opts.pose_threshold_deg
+    supported = estimate.geometry.num_inliers >= opts.min_stop_inliers
+    return opts.early_stop and supported and max(d_rot, d_trans) < opts.pose_threshold_deg
+
+
+def _guides_better(estimate: PoseEstimate, guide: PoseEstimate | None, guide_with: str) -> bool:
+    """Should `estimate` replace `guide` as the F that gates pose-guided matching?"""
+    if not estimate.ok:
+        return False
+    if guide_with == "last" or guide is None:
+        return True
+    return estimate.geometry.num_inliers >= guide.geometry.num_inliers  # ties go to the later block
 
 
 def _pool(x: torch.Tensor, keep: torch.Tensor, selected: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -138,6 +148,8 @@ def run_loop(
 
     trace: list[dict] = []
     pose: PoseEstimate | None = None
+    guide: PoseEstimate | None = None  # the estimate pose-guided matching gates with
+    guide_block = 0
     previous: PoseEstimate | None = None
     log_p = None
     pairs = np.zeros((0, 2), np.int64)
@@ -164,6 +176,8 @@ def run_loop(
             estimate = images.estimate(pairs, keep0, keep1, ransac_px, opts.ransac_confidence)
             entry["inliers"] = int(estimate.geometry.num_inliers) if estimate.ok else 0
             pose = estimate if estimate.ok else pose
+            if _guides_better(estimate, guide, opts.guide_with):
+                guide, guide_block = estimate, t + 1
         converged = False
         if pose_block and estimate is not None:
             converged = _pose_has_converged(previous, estimate, opts, entry)
@@ -187,15 +201,16 @@ def run_loop(
     if pose is not None and pose.from_prior:
         flags.append("early_stop_used_pinhole_prior")
 
-    # Pose-guided matching on the keypoints still in play, with the last good F.
-    if opts.pose_guided and pose is not None and pose.geometry.F is not None:
+    # Pose-guided matching on the keypoints still in play, with the last (or best-supported) F.
+    if opts.pose_guided and guide is not None and guide.geometry.F is not None:
         start = time.perf_counter()
         cur0 = torch.from_numpy(feats0.keypoints).to(device)[keep0]
         cur1 = torch.from_numpy(feats1.keypoints).to(device)[keep1]
         gate = opts.guided_threshold * max(*feats0.image_size, *feats1.image_size)
-        pairs, scores = _pairs(*pose_guided_matches(log_p, cur0, cur1, pose.geometry.F, gate, theta_m,
+        pairs, scores = _pairs(*pose_guided_matches(log_p, cur0, cur1, guide.geometry.F, gate, theta_m,
                                                     opts.guided_renormalize))
-        trace.append({"stage": "pose_guided", "matches": int(len(pairs)), "time_s": time.perf_counter() - start})
+        trace.append({"stage": "pose_guided", "gated_by_block": guide_block, "matches": int(len(pairs)),
+                      "time_s": time.perf_counter() - start})
 
     matches = np.stack([keep0.cpu().numpy()[pairs[:, 0]], keep1.cpu().numpy()[pairs[:, 1]]], 1).astype(np.int64)
     return LoopOutcome(matches.reshape(-1, 2), scores, pose, trace, flags)

@@ -8,6 +8,7 @@ from typing import Any
 from .. import ImpError
 
 MODES = ("imp", "eimp")
+GUIDES = ("last", "most_inliers")
 
 
 @dataclass
@@ -25,6 +26,10 @@ class MatcherOptions:
     early_stop: bool = True
     pose_threshold_deg: float = 1.5  # theta_P
     first_pose_block: int = 3  # poses are estimated after this block (1-based) and later
+    # The stop test only fires on a pose with at least this many inliers (0: the paper's test).
+    # Two poses from a handful of inliers can agree and both be wrong. With guide_with below it
+    # lifted held-out pose AUC@10 by 1.4 (IMP) and 1.3 (EIMP) points (weights/MODEL_CARD.md).
+    min_stop_inliers: int = 30
     pose_guided: bool = True
     # Sampson gate of pose-guided matching as a fraction of the long image side:
     # 8 px at 640 px (DESIGN pilot), i.e. 12.8 px at 1024 px (the paper's 12 px).
@@ -32,6 +37,9 @@ class MatcherOptions:
     # Sinkhorn iterations on the gated assignment (0: the paper's plain mask). 10 lifted pose
     # AUC@10 on held-out synthetic pairs from 38.7 to 39.9 (weights/MODEL_CARD.md).
     guided_renormalize: int = 10
+    # Which block estimate gates pose-guided matching: "last" (the paper) or "most_inliers"
+    # (when the pose has not settled, the last block's is not the best supported one).
+    guide_with: str = "most_inliers"
     pooling: bool | None = None  # None = on for eimp, off for imp
     pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
     min_pool_keypoints: int = 256
@@ -56,6 +64,10 @@ class MatcherOptions:
             raise ImpError("num_blocks must be at least 1")
         if self.pool_candidates not in ("matchability", "best_match"):
             raise ImpError("pool_candidates must be 'matchability' or 'best_match'")
+        if self.guide_with not in GUIDES:
+            raise ImpError(f"guide_with must be one of {', '.join(GUIDES)}")
+        if self.min_stop_inliers < 0:
+            raise ImpError("min_stop_inliers must be at least 0")
         if self.first_pose_block < 1:
             raise ImpError("first_pose_block must be at least 1")
 
