@@ -95,6 +95,20 @@ def test_uncalibrated_json_on_stdout_has_null_pose_and_plot(tmp_path, random_wei
     assert plot.stat().st_size > 10_000
 
 
+def test_the_papers_stop_test_and_gate_from_the_command_line(random_weights, herzjesu):
+    result = run(["match", *herzjesu, "--json", "--weights", random_weights, *FAST_OPTIONS, *ALL_MUTUAL,
+                  "--min-stop-inliers", "0", "--guide-with", "last", "--no-early-stop"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["config"]["min_stop_inliers"] == 0 and data["config"]["guide_with"] == "last"
+    blocks = [it for it in data["iterations"] if "block" in it]
+    guided = [it for it in data["iterations"] if it.get("stage") == "pose_guided"]
+    # Gated with the last block's F, whatever its support.
+    assert len(guided) == 1 and guided[0]["gated_by_block"] == blocks[-1]["block"]
+    bad = run(["match", *herzjesu, "--weights", random_weights, "--guide-with", "first"])
+    assert bad.exit_code == 2 and "Traceback" not in bad.output
+
+
 def test_focal_sets_centred_intrinsics_for_both_images(tmp_path, weights_env, herzjesu):
     result = run(["match", *herzjesu, "--focal", "575", "--json", *FAST_OPTIONS, *ALL_MUTUAL])
     assert result.exit_code == 0, result.output

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, TypeVar
 
 import click
 
+from ..pipeline.options import GUIDES, MatcherOptions
+
 if TYPE_CHECKING:
     import numpy as np
     from rich.console import Console
@@ -143,12 +145,18 @@ _MATCHER_OPTIONS = [
                  help="Robust estimator threshold in pixels at 640 px, scaled with image size."),
     click.option("--no-early-stop", is_flag=True, help="Run every block even when the pose has converged."),
     click.option("--no-pose-guided", is_flag=True, help="Skip the final pose-guided matching."),
+    click.option("--min-stop-inliers", type=click.IntRange(min=0), default=MatcherOptions.min_stop_inliers,
+                 show_default=True,
+                 help="Early stop only on a pose with at least this many inliers (0: the paper's test)."),
+    click.option("--guide-with", type=click.Choice(GUIDES), default=MatcherOptions.guide_with, show_default=True,
+                 help="Block estimate whose F gates pose-guided matching (last: the paper's)."),
 ]
 
 #: The keyword arguments `matcher_options` adds to a command.
 MATCHER_KEYS = (
     "features", "mode", "max_keypoints", "resize", "device", "threads", "weights", "feature_weights",
     "num_blocks", "match_threshold", "ransac_threshold", "no_early_stop", "no_pose_guided",
+    "min_stop_inliers", "guide_with",
 )
 
 
@@ -188,6 +196,8 @@ def build_matcher(options: dict[str, Any]) -> "Matcher":
         ransac_threshold=options["ransac_threshold"],
         early_stop=not options["no_early_stop"],
         pose_guided=not options["no_pose_guided"],
+        min_stop_inliers=options["min_stop_inliers"],
+        guide_with=options["guide_with"],
     )
 
 

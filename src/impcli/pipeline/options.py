@@ -8,7 +8,7 @@ from typing import Any
 from .. import ImpError
 
 MODES = ("imp", "eimp")
-GUIDES = ("last", "most_inliers")
+GUIDES = ("most_inliers", "last")
 
 
 @dataclass
