@@ -63,9 +63,10 @@ def test_early_stop_waits_for_a_pose_with_enough_inliers(image0, warped) -> None
     assert len([it for it in full.iterations if "block" in it]) == 6
 
 
-def _scripted(monkeypatch, inliers: list[int]) -> list[np.ndarray]:
-    """Block estimates with these inlier counts (distinct F each); returns the F list and
-    records the F that pose-guided matching receives in it, last."""
+def _scripted(monkeypatch, inliers: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Make the loop's block estimates have these inlier counts and a distinct F each.
+
+    Returns (the F of each estimate, the F list pose-guided matching is called with)."""
     from impcli.pipeline import iterative
     from impcli.pipeline.geometry import PoseEstimate
     from impcli.robust import TwoViewGeometry
@@ -207,10 +208,10 @@ def test_options_are_validated() -> None:
         Matcher(model=untrained(2), mode="fast")
     with pytest.raises(ImpError, match="features"):
         Matcher(model=untrained(2), features="superpoint")
-    # A misspelt option is an ImpError that names it, not a TypeError from the dataclass.
     with pytest.raises(ImpError, match="guide_with"):
         Matcher(model=untrained(2), guide_with="first")
     with pytest.raises(ImpError, match="min_stop_inliers"):
         Matcher(model=untrained(2), min_stop_inliers=-1)
+    # A misspelt option is an ImpError that names it, not a TypeError from the dataclass.
     with pytest.raises(ImpError, match="unknown matcher option erly_stop"):
         Matcher(model=untrained(2), erly_stop=False)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, TypeVar
 
 import click
 
-from ..pipeline.options import GUIDES, MatcherOptions
+from ..pipeline.options import GUIDES, MODES, MatcherOptions
 
 if TYPE_CHECKING:
     import numpy as np
@@ -115,7 +115,6 @@ def spinner(message: str, quiet: bool = False) -> Iterator[Any]:
 # --- matcher options ---------------------------------------------------------------------------
 
 FEATURES = ("rootsift", "superpoint")
-MODES = ("imp", "eimp")
 DEVICES = ("auto", "cpu", "cuda")
 
 _MATCHER_OPTIONS = [

@@ -202,7 +202,7 @@ def run_loop(
         flags.append("early_stop_used_pinhole_prior")
 
     # Pose-guided matching on the keypoints still in play, with the last (or best-supported) F.
-    if opts.pose_guided and guide is not None and guide.geometry.F is not None:
+    if opts.pose_guided and guide is not None:  # a guide always has an F (_guides_better)
         start = time.perf_counter()
         cur0 = torch.from_numpy(feats0.keypoints).to(device)[keep0]
         cur1 = torch.from_numpy(feats1.keypoints).to(device)[keep1]
