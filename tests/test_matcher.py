@@ -16,6 +16,7 @@ from impcli.geometry.epipolar import sampson_distance
 from impcli.models.imp import IMP, IMPConfig
 from impcli.models.sinkhorn import log_optimal_transport
 from impcli.pipeline.iterative import pose_guided_matches
+from impcli.pipeline.options import MatcherOptions
 
 DATA = Path(__file__).parent / "data"
 # A mild homography: the "easy pair" of an image and a slightly warped copy.
@@ -154,6 +155,41 @@ def test_eimp_prunes_for_real_and_returns_original_indices(image0) -> None:
     inl = eimp.matches[eimp.inliers]
     d = np.linalg.norm(eimp.keypoints0[inl[:, 0]] - eimp.keypoints1[inl[:, 1]], axis=1)
     assert len(d) > 30 and np.mean(d < 1.0) > 0.95
+
+
+def test_eimp_leaves_sets_at_the_floor_whole(image0) -> None:
+    # A third of the image: a few hundred keypoints against image 0's 1024.
+    h, w = image0.shape[:2]
+    crop = np.ascontiguousarray(image0[: h // 3, : w // 3])
+    opts = {"max_keypoints": 1024, "resize": None, "early_stop": False, "first_pose_block": 1, "mode": "eimp"}
+
+    def kept(**extra) -> list[tuple[int, int]]:
+        r = Matcher(model=with_dustbin(untrained(4), 45.0), **opts, **extra).match(image0, crop)
+        return [(it["keypoints0"], it["keypoints1"]) for it in r.iterations if "block" in it]
+
+    floor = MatcherOptions().min_pool_keypoints
+    default = kept()
+    n0, n1 = default[0]
+    assert n1 <= floor < n0
+    assert all(k1 == n1 for _, k1 in default)  # the small set is never pruned
+    assert default[-1][0] < n0  # the large one is
+    assert kept(min_pool_keypoints=64)[-1][1] < n1  # with a lower floor the small set is pruned too
+
+
+def test_eimp_is_imp_when_no_set_is_above_the_floor(image0, warped) -> None:
+    # Pooling could not remove anything, so EIMP must not pay for it, nor differ from IMP.
+    opts = {"max_keypoints": 300, "resize": None}
+    imp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="imp", **opts).match(image0, warped)
+    eimp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="eimp", min_pool_keypoints=300, **opts).match(
+        image0, warped
+    )
+    assert np.array_equal(imp.matches, eimp.matches) and np.array_equal(imp.inliers, eimp.inliers)
+
+    def steps(r) -> list[dict]:
+        return [{k: v for k, v in it.items() if k != "time_s"} for it in r.iterations]
+
+    assert steps(imp) == steps(eimp)  # same blocks, and no matching before the first pose block
+    assert "matches" not in steps(eimp)[0]
 
 
 def features(xy: np.ndarray, size=(640, 480), seed: int = 0) -> Features:

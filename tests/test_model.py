@@ -135,8 +135,8 @@ def test_pooling_keeps_candidates_and_small_sets() -> None:
     assert len(keep0_best) <= len(keep0)
     # Scores reduced inside the block give the same selection as the full probabilities.
     reduced = BlockAttention(*(received_attention(a) for a in (att.self0, att.self1, att.cross0, att.cross1)))
-    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2, candidates="matchability")[0], keep0)
-    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2)[0], keep0_best)
+    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2, min_keypoints=256, candidates="matchability")[0], keep0)
+    assert torch.equal(adaptive_pooling(log_p, reduced, threshold=0.2, min_keypoints=256)[0], keep0_best)
     # Sets of at most min_keypoints are never pruned.
     small0, small1 = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=500)
     assert len(small0) == n0 and len(small1) == n1

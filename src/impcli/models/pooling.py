@@ -46,7 +46,7 @@ def adaptive_pooling(
     log_assignment: torch.Tensor,
     attention: BlockAttention,  # probabilities, or received_attention of them
     threshold: float,
-    min_keypoints: int = 256,
+    min_keypoints: int,  # MatcherOptions.min_pool_keypoints is the one default
     candidates: str = "best_match",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices of the keypoints to keep in image 0 and image 1.

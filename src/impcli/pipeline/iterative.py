@@ -158,12 +158,15 @@ def run_loop(
         start = time.perf_counter()
         entry = {"block": t + 1, "keypoints0": int(len(keep0)), "keypoints1": int(len(keep1))}
         trace.append(entry)
+        # Pooling leaves sets at its floor whole, and sets only shrink: once neither set is
+        # above the floor, EIMP does what IMP does rather than score, match and estimate for nothing.
+        prunes = pooling and max(len(keep0), len(keep1)) > opts.min_pool_keypoints
         # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP); the full
         # attention matrices are 4 x N^2 floats each, 1 GB apiece at 8k keypoints.
-        x0, x1, attention = model.block(t, x0, x1, received_attention if pooling else _discard)
+        x0, x1, attention = model.block(t, x0, x1, received_attention if prunes else _discard)
         is_last = t == num_blocks - 1
         pose_block = t + 1 >= opts.first_pose_block
-        if not (pooling or is_last or pose_block):
+        if not (prunes or is_last or pose_block):
             # Nothing reads this block's matches: IMP skips its Sinkhorn (half a block's time).
             entry["time_s"] = time.perf_counter() - start
             continue
@@ -172,7 +175,7 @@ def run_loop(
         entry["matches"] = int(len(pairs))
 
         estimate = None
-        if pose_block or (pooling and not is_last):
+        if pose_block or (prunes and not is_last):
             estimate = images.estimate(pairs, keep0, keep1, ransac_px, opts.ransac_confidence)
             entry["inliers"] = int(estimate.geometry.num_inliers) if estimate.ok else 0
             pose = estimate if estimate.ok else pose
@@ -183,7 +186,7 @@ def run_loop(
             converged = _pose_has_converged(previous, estimate, opts, entry)
             previous = estimate if estimate.R is not None else None
 
-        if pooling and not converged and not is_last:
+        if prunes and not converged and not is_last:
             ratio = 1.0
             if opts.pose_uncertainty:
                 ratio = estimate.geometry.inlier_ratio if estimate is not None and estimate.ok else 0.0

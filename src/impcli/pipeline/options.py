@@ -42,7 +42,10 @@ class MatcherOptions:
     guide_with: str = "most_inliers"
     pooling: bool | None = None  # None = on for eimp, off for imp
     pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
-    min_pool_keypoints: int = 256
+    # Sets this small are not pruned. DESIGN.md says 256; 512 raised EIMP's held-out pose AUC@10
+    # from 38.2 to 38.6 (no set down by more than 0.7) at the same speed at 2k+ keypoints,
+    # where sets stay larger (weights/MODEL_CARD.md).
+    min_pool_keypoints: int = 512
     # Pooling candidates: "best_match" (the paper's matched keypoints: best-partner probability
     # >= theta_m * r) or "matchability" (1 - dustbin probability, DESIGN.md's reading). At 2k
     # keypoints best_match ran at 0.51x IMP-all against 0.71x, with pose AUC@10 within 1 point of
