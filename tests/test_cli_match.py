@@ -109,6 +109,25 @@ def test_the_papers_stop_test_and_gate_from_the_command_line(random_weights, her
     assert bad.exit_code == 2 and "Traceback" not in bad.output
 
 
+def test_eimp_pooling_options_from_the_command_line(random_weights, herzjesu):
+    def blocks(*extra: str) -> tuple[dict, list[dict]]:
+        result = run(["match", *herzjesu, "--json", "--weights", random_weights, *FAST_OPTIONS,
+                      "--mode", "eimp", "--no-early-stop", *extra])
+        assert result.exit_code == 0, result.output
+        data = json.loads(result.stdout)
+        return data["config"], [it for it in data["iterations"] if "block" in it]
+
+    # 256 keypoints a view. Above the floor, pooling needs block 1's matches; at it, EIMP is IMP.
+    config, pooled = blocks("--min-pool-keypoints", "64", "--pool-candidates", "matchability")
+    assert config["min_pool_keypoints"] == 64 and config["pool_candidates"] == "matchability"
+    assert "matches" in pooled[0]
+    config, whole = blocks("--min-pool-keypoints", "256")
+    assert config["pool_candidates"] == "best_match"
+    assert "matches" not in whole[0] and all(b["keypoints0"] == 256 for b in whole)
+    bad = run(["match", *herzjesu, "--weights", random_weights, "--pool-candidates", "attention"])
+    assert bad.exit_code == 2 and "Traceback" not in bad.output
+
+
 def test_focal_sets_centred_intrinsics_for_both_images(tmp_path, weights_env, herzjesu):
     result = run(["match", *herzjesu, "--focal", "575", "--json", *FAST_OPTIONS, *ALL_MUTUAL])
     assert result.exit_code == 0, result.output

@@ -248,6 +248,10 @@ def test_options_are_validated() -> None:
         Matcher(model=untrained(2), guide_with="first")
     with pytest.raises(ImpError, match="min_stop_inliers"):
         Matcher(model=untrained(2), min_stop_inliers=-1)
+    with pytest.raises(ImpError, match="min_pool_keypoints"):
+        Matcher(model=untrained(2), min_pool_keypoints=-1)
+    with pytest.raises(ImpError, match="pool_candidates"):
+        Matcher(model=untrained(2), pool_candidates="attention")
     # A misspelt option is an ImpError that names it, not a TypeError from the dataclass.
     with pytest.raises(ImpError, match="unknown matcher option erly_stop"):
         Matcher(model=untrained(2), erly_stop=False)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, TypeVar
 
 import click
 
-from ..pipeline.options import GUIDES, MODES, MatcherOptions
+from ..pipeline.options import CANDIDATES, GUIDES, MODES, MatcherOptions
 
 if TYPE_CHECKING:
     import numpy as np
@@ -149,13 +149,19 @@ _MATCHER_OPTIONS = [
                  help="Early stop only on a pose with at least this many inliers (0: the paper's test)."),
     click.option("--guide-with", type=click.Choice(GUIDES), default=MatcherOptions.guide_with, show_default=True,
                  help="Block estimate whose F gates pose-guided matching (last: the paper's)."),
+    click.option("--min-pool-keypoints", type=click.IntRange(min=0), default=MatcherOptions.min_pool_keypoints,
+                 show_default=True, help="EIMP: a set of at most this many keypoints is not pruned."),
+    click.option("--pool-candidates", type=click.Choice(CANDIDATES), default=MatcherOptions.pool_candidates,
+                 show_default=True,
+                 help="EIMP: keypoints that stay by their best match's probability, or by matchability "
+                      "(keeps more, slower)."),
 ]
 
 #: The keyword arguments `matcher_options` adds to a command.
 MATCHER_KEYS = (
     "features", "mode", "max_keypoints", "resize", "device", "threads", "weights", "feature_weights",
     "num_blocks", "match_threshold", "ransac_threshold", "no_early_stop", "no_pose_guided",
-    "min_stop_inliers", "guide_with",
+    "min_stop_inliers", "guide_with", "min_pool_keypoints", "pool_candidates",
 )
 
 
@@ -197,6 +203,8 @@ def build_matcher(options: dict[str, Any]) -> "Matcher":
         pose_guided=not options["no_pose_guided"],
         min_stop_inliers=options["min_stop_inliers"],
         guide_with=options["guide_with"],
+        min_pool_keypoints=options["min_pool_keypoints"],
+        pool_candidates=options["pool_candidates"],
     )
 
 

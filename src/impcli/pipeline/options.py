@@ -9,6 +9,7 @@ from .. import ImpError
 
 MODES = ("imp", "eimp")
 GUIDES = ("most_inliers", "last")
+CANDIDATES = ("best_match", "matchability")
 
 
 @dataclass
@@ -65,8 +66,10 @@ class MatcherOptions:
             raise ImpError("resize must be positive (or 0 for no resizing)")
         if self.num_blocks is not None and self.num_blocks < 1:
             raise ImpError("num_blocks must be at least 1")
-        if self.pool_candidates not in ("matchability", "best_match"):
-            raise ImpError("pool_candidates must be 'matchability' or 'best_match'")
+        if self.pool_candidates not in CANDIDATES:
+            raise ImpError(f"pool_candidates must be one of {', '.join(CANDIDATES)}")
+        if self.min_pool_keypoints < 0:
+            raise ImpError("min_pool_keypoints must be at least 0")
         if self.guide_with not in GUIDES:
             raise ImpError(f"guide_with must be one of {', '.join(GUIDES)}")
         if self.min_stop_inliers < 0:
