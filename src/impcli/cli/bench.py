@@ -12,7 +12,8 @@ from .common import stdout_console, user_errors
 @click.option("--keypoints", default="512,1024,2048,4096,8192", show_default=True,
               help="Comma-separated keypoint counts per image.")
 @click.option("--modes", default="imp-all,imp,eimp", show_default=True,
-              help="imp-all (every block), imp (early stop), eimp (early stop + adaptive pooling).")
+              help="imp-all (every block), imp (early stop), eimp (early stop + adaptive pooling), "
+                   "eimp-matchability (eimp, pooling candidates by matchability).")
 @click.option("--runs", type=int, default=3, show_default=True, help="Timed runs after one warm-up (median).")
 @click.option("--threads", type=int, default=None, help="Threads for torch and OpenCV (default: all cores).")
 @click.option("--weights", type=click.Path(exists=True, dir_okay=False), default=None, help="Matcher weights.")
