@@ -26,9 +26,14 @@ def _scores(attention: torch.Tensor) -> torch.Tensor:
     return received_attention(attention) if attention.dim() == 4 else attention
 
 
+def prunable(num_keypoints: int, min_keypoints: int) -> bool:
+    """Can pooling remove anything from a set of this size? Sets at the floor are kept whole."""
+    return num_keypoints > min_keypoints
+
+
 def _keep(candidates: torch.Tensor, self_score: torch.Tensor, cross_score: torch.Tensor, min_keypoints: int) -> torch.Tensor:
     n = candidates.numel()
-    if n <= min_keypoints or not bool(candidates.any()):
+    if not prunable(n, min_keypoints) or not bool(candidates.any()):
         return torch.arange(n, device=candidates.device)
     keep = candidates.clone()
     keep |= self_score >= self_score[candidates].median()

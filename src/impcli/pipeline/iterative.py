@@ -15,7 +15,7 @@ from ..features.base import Features
 from ..geometry.epipolar import sampson_distance_matrix_torch
 from ..geometry.pose import pose_change
 from ..models.imp import IMP
-from ..models.pooling import adaptive_pooling, received_attention
+from ..models.pooling import adaptive_pooling, prunable, received_attention
 from ..models.sinkhorn import mutual_matches, sinkhorn
 from .geometry import PoseEstimate, estimate_pose, ransac_threshold_px
 from .options import MatcherOptions
@@ -138,6 +138,7 @@ def run_loop(
     images = _Images(feats0, feats1, K0, K1)
     ransac_px = ransac_threshold_px(feats0.image_size, feats1.image_size, opts.ransac_threshold)
     pooling = opts.use_pooling
+    floor = opts.min_pool_keypoints  # pooling keeps sets of this size or fewer whole
 
     k0, s0, d0, z0 = _to_tensors(feats0, device)
     k1, s1, d1, z1 = _to_tensors(feats1, device)
@@ -158,9 +159,9 @@ def run_loop(
         start = time.perf_counter()
         entry = {"block": t + 1, "keypoints0": int(len(keep0)), "keypoints1": int(len(keep1))}
         trace.append(entry)
-        # Pooling leaves sets at its floor whole, and sets only shrink: once neither set is
-        # above the floor, EIMP does what IMP does rather than score, match and estimate for nothing.
-        prunes = pooling and max(len(keep0), len(keep1)) > opts.min_pool_keypoints
+        # Sets only shrink: once pooling can remove nothing from either set, EIMP does what IMP
+        # does rather than score, match and estimate for nothing.
+        prunes = pooling and (prunable(len(keep0), floor) or prunable(len(keep1), floor))
         # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP); the full
         # attention matrices are 4 x N^2 floats each, 1 GB apiece at 8k keypoints.
         x0, x1, attention = model.block(t, x0, x1, received_attention if prunes else _discard)
@@ -190,7 +191,7 @@ def run_loop(
             ratio = 1.0
             if opts.pose_uncertainty:
                 ratio = estimate.geometry.inlier_ratio if estimate is not None and estimate.ok else 0.0
-            sel0, sel1 = adaptive_pooling(log_p, attention, theta_m * ratio, opts.min_pool_keypoints,
+            sel0, sel1 = adaptive_pooling(log_p, attention, theta_m * ratio, floor,
                                           opts.pool_candidates)
             x0, keep0 = _pool(x0, keep0, sel0)
             x1, keep1 = _pool(x1, keep1, sel1)

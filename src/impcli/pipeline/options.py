@@ -49,7 +49,7 @@ class MatcherOptions:
     min_pool_keypoints: int = 512
     # Pooling candidates: "best_match" (the paper's matched keypoints: best-partner probability
     # >= theta_m * r) or "matchability" (1 - dustbin probability, DESIGN.md's reading). At 2k
-    # keypoints best_match ran at 0.51x IMP-all against 0.71x, with pose AUC@10 within 1 point of
+    # keypoints best_match ran at 0.54x IMP-all against 0.81x, with pose AUC@10 within 1 point of
     # IMP on every dev pose set (README, Performance).
     pool_candidates: str = "best_match"
     # Robust estimator threshold in px for an image whose long side is 640 px, scaled with
