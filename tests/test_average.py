@@ -1,0 +1,65 @@
+"""Averaging weight files of fine-tunes of one model."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from impcli import ImpError
+from impcli.models.imp import IMP, IMPConfig, load_model, save_model, weights_meta
+from impcli.training.average import average_models, main
+
+
+def _run(path, config: IMPConfig, seed: int, init: str = "start.pt") -> IMP:
+    torch.manual_seed(seed)
+    model = IMP(config)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_()
+    save_model(model, path, {"train_config": {"init_weights": init}, "step": seed})
+    return model
+
+
+def test_average_is_the_mean_of_every_tensor(tmp_path) -> None:
+    config = IMPConfig(num_blocks=1)
+    runs = [_run(tmp_path / f"{i}.pt", config, seed=i) for i in range(3)]
+    soup, meta = average_models([tmp_path / f"{i}.pt" for i in range(3)])
+    for name, value in soup.state_dict().items():
+        expected = sum(r.state_dict()[name] for r in runs) / 3
+        assert torch.allclose(value, expected, atol=1e-6), name
+    assert meta["average_of"] == [str(tmp_path / f"{i}.pt") for i in range(3)]
+    assert [m["step"] for m in meta["ingredients"]] == [0, 1, 2]
+
+
+def test_average_command_writes_a_loadable_file(tmp_path) -> None:
+    config = IMPConfig(num_blocks=1)
+    a = _run(tmp_path / "a.pt", config, seed=0)
+    _run(tmp_path / "b.pt", config, seed=1)
+    assert main([str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "soup.pt")]) == 0
+    soup = load_model(tmp_path / "soup.pt")
+    assert soup.config == a.config
+    assert len(weights_meta(tmp_path / "soup.pt")["ingredients"]) == 2
+    # The same file twice averages to itself.
+    assert main([str(tmp_path / "a.pt"), str(tmp_path / "a.pt"), "--out", str(tmp_path / "same.pt")]) == 0
+    same = load_model(tmp_path / "same.pt").state_dict()
+    assert all(torch.allclose(v, a.state_dict()[k]) for k, v in same.items())
+
+
+def test_average_refuses_runs_of_different_networks_or_starts(tmp_path, capsys) -> None:
+    _run(tmp_path / "a.pt", IMPConfig(num_blocks=1), seed=0)
+    _run(tmp_path / "b.pt", IMPConfig(num_blocks=2), seed=1)
+    _run(tmp_path / "c.pt", IMPConfig(num_blocks=1), seed=2, init="other.pt")
+    with pytest.raises(ImpError, match="different network"):
+        average_models([tmp_path / "a.pt", tmp_path / "b.pt"])
+    with pytest.raises(ImpError, match="different weights"):
+        average_models([tmp_path / "a.pt", tmp_path / "c.pt"])
+    soup, _ = average_models([tmp_path / "a.pt", tmp_path / "c.pt"], allow_different_init=True)
+    assert soup.config.num_blocks == 1
+    with pytest.raises(ImpError, match="at least two"):
+        average_models([tmp_path / "a.pt"])
+
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    code = main([str(tmp_path / "a.pt"), str(tmp_path / "bad.pt"), "--out", str(tmp_path / "x.pt")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: ") and "Traceback" not in err
+    assert not (tmp_path / "x.pt").exists()
