@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from .. import ImpError
-from ..models.imp import IMP, IMPConfig, load_model, save_model, weights_meta
+from ..models.imp import IMP, load_model, save_model, weights_meta
 
 
 def _init_weights(meta: dict) -> str | None:
@@ -42,7 +42,7 @@ def average_models(paths: list[str | Path], allow_different_init: bool = False) 
     if len(starts) > 1 and not allow_different_init:
         raise ImpError(
             "these runs started from different weights (" + ", ".join(sorted(str(s) for s in starts))
-            + "); their average is not a soup of one model (pass allow_different_init to average anyway)"
+            + "); their average is not a soup of one model (--allow-different-init averages them anyway)"
         )
 
     states = [m.state_dict() for m in models]
@@ -54,7 +54,7 @@ def average_models(paths: list[str | Path], allow_different_init: bool = False) 
             if any(not torch.equal(s[name], first) for s in states[1:]):
                 raise ImpError(f"the non-float tensor {name} differs between the files; they cannot be averaged")
             averaged[name] = first.clone()
-    soup = IMP(IMPConfig.from_dict(config.to_dict()))
+    soup = IMP(config)
     soup.load_state_dict(averaged)
     meta = {"average_of": [str(p) for p in paths], "ingredients": metas}
     return soup.eval(), meta
