@@ -283,3 +283,30 @@ def test_held_out_validation_command_reports_bad_input_in_one_line(tiny_cache, r
         assert main(argv) == 2, argv
         captured = capsys.readouterr()
         assert captured.out == "" and captured.err.count("\n") == 1 and message in captured.err, captured.err
+
+
+def test_validation_reports_compare_pair_by_pair(tiny_cache, random_weights, tmp_path, capsys) -> None:
+    from impcli.evaluation.paired import main as paired_main
+    from impcli.training.validate import main
+
+    val = str(tiny_cache / "val")
+    reports = [tmp_path / "a.json", tmp_path / "b.json"]
+    for path in reports:
+        assert main([str(random_weights), "--val", val, "--no-blocks", "--threads", "1", "--json", str(path)]) == 0
+        printed = json.loads(capsys.readouterr().out)
+        assert "pair_errors" not in printed  # the console gets the summary, the file every pair
+    written = json.loads(reports[0].read_text())
+    assert [seed for seed, _ in written["pair_errors"]] == [1_000_000, 1_000_001]
+    assert all(err is None or err >= 0 for _, err in written["pair_errors"])
+    assert written["pose_auc_5_10_20"] == printed["pose_auc_5_10_20"]
+
+    # The same weights twice: no gap on any threshold.
+    assert paired_main([str(p) for p in reports]) == 0
+    out = capsys.readouterr().out
+    assert "2 pairs" in out and out.count("a - b = +0.0  [+0.0, +0.0]") == 3
+
+    # A summary without per-pair errors cannot be paired.
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps({k: v for k, v in written.items() if k != "pair_errors"}))
+    assert paired_main([str(reports[0]), str(bare)]) == 2
+    assert "no per-pair errors" in capsys.readouterr().err

@@ -1,11 +1,13 @@
 """Held-out synthetic validation of trained weights: matching per block and pose accuracy.
 
-    python -m impcli.training.validate WEIGHTS.pt --val CACHE_DIR [--pairs 200]
+    python -m impcli.training.validate WEIGHTS.pt --val CACHE_DIR [--pairs 200] [--json REPORT.json]
 
 Per block: precision and recall of the mutual matches against the depth ground truth
 (all keypoints of each pair, up to the cache's count), at the match threshold the matcher
 uses. Pose: the full test-time procedure (Matcher.match_features with the true intrinsics),
 AUC of the max(R, t) error at 5/10/20 deg; a pair without a pose counts as an infinite error.
+The report also holds each pair's error by seed, so that two weight files can be compared pair
+by pair (``python -m impcli.evaluation.paired A.json B.json``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -48,9 +51,11 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     rng = np.random.default_rng(0)
     correct = predicted = total = 0
     errors = []
+    seeds = []
     n = min(num_pairs, len(pairs))
     for i in range(n):
         pair = pairs[i]
+        seeds.append(int(pair["seed"]))
         size = min(len(pair["keypoints0"]), len(pair["keypoints1"]))
         if size < 16:
             errors.append(np.inf)
@@ -74,6 +79,8 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
         report["recall_per_block"] = (np.asarray(correct) / np.maximum(total, 1)).round(4).tolist()
     report["pose_auc_5_10_20"] = [round(a, 4) for a in pose_auc(errors, [5, 10, 20])]
     report["pose_failures"] = int(np.sum(~np.isfinite(errors)))
+    # null for a failure: inf is not JSON.
+    report["pair_errors"] = [[s, float(e) if np.isfinite(e) else None] for s, e in zip(seeds, errors)]
     return report
 
 
@@ -93,15 +100,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="a Matcher option, e.g. early_stop=false (repeatable)")
     parser.add_argument("--no-blocks", action="store_true", help="skip the per-block precision / recall")
+    parser.add_argument("--json", metavar="PATH", help="also write the report with every pair's error here")
     args = parser.parse_args(argv)
     options = dict(_parse_option(o) for o in args.option)
     try:
         report = validate(args.weights, args.val, args.pairs, args.threads, blocks=not args.no_blocks, **options)
+        if args.json:
+            _write(report, args.json)
     except ImpError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(report, indent=1))
+    print(json.dumps({k: v for k, v in report.items() if k != "pair_errors"}, indent=1))
     return 0
+
+
+def _write(report: dict, path: str) -> None:
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise ImpError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 if __name__ == "__main__":

@@ -1,0 +1,97 @@
+"""Paired bootstrap of an AUC gap: the point estimate, its interval, and the command."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from impcli import ImpError
+from impcli.evaluation.paired import main, paired_auc_difference
+
+
+def test_the_gap_on_the_given_pairs_is_computed_by_hand() -> None:
+    # AUC@5 of errors (1, 3): area 0.25 + 1.5 + 2 over 5 = 0.75; of (fail, 3): 0.75 + 1 over 5 = 0.35.
+    (d,) = paired_auc_difference([1.0, 3.0], [math.inf, 3.0], [5.0], num_resamples=200)
+    assert d.threshold == 5.0 and d.difference == pytest.approx(0.40)
+    assert d.low <= d.difference <= d.high
+
+
+def test_identical_errors_give_no_gap_and_no_spread() -> None:
+    errors = np.random.default_rng(1).uniform(0, 30, 40)
+    for d in paired_auc_difference(errors, errors, [5, 10, 20], num_resamples=300):
+        assert d.difference == d.low == d.high == 0.0 and d.prob_a_better == 0.0
+
+
+def test_a_method_better_on_every_pair_wins_every_resample() -> None:
+    b = np.random.default_rng(2).uniform(1, 9, 30)
+    d5, d10 = paired_auc_difference(b - 0.5, b, [5, 10], num_resamples=500)
+    assert d5.difference > 0 and d10.difference > 0 and d10.low > 0 and d10.prob_a_better == 1.0
+    # The two sides share each draw, so a small gap on every pair comes out sharp.
+    assert d10.high - d10.low < 0.05
+
+
+def test_the_interval_widens_with_fewer_pairs_and_reproduces_with_its_seed() -> None:
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(0, 12, 200), rng.uniform(0, 12, 200)
+    few = paired_auc_difference(a[:20], b[:20], [10], num_resamples=1000)[0]
+    many = paired_auc_difference(a, b, [10], num_resamples=1000)[0]
+    assert (many.high - many.low) < (few.high - few.low)
+    assert paired_auc_difference(a, b, [10], seed=7) == paired_auc_difference(a, b, [10], seed=7)
+
+
+def test_bad_arguments_raise_impcli_errors() -> None:
+    with pytest.raises(ImpError, match="same pairs"):
+        paired_auc_difference([1.0, 2.0], [1.0], [10])
+    with pytest.raises(ImpError, match="no pairs"):
+        paired_auc_difference([], [], [10])
+    with pytest.raises(ImpError, match="between 0 and 1"):
+        paired_auc_difference([1.0], [2.0], [10], level=95)
+
+
+def _eval_report(errors: dict[str, list]) -> dict:
+    """The shape `imp eval --json` writes, one set of pairs p0, p1, ...; null is a failure."""
+    pairs = [{"name0": f"p{i}", "name1": f"q{i}", "method": m, "error": e, "failed": e is None}
+             for m, errs in errors.items() for i, e in enumerate(errs)]
+    return {"sets": [{"name": "wide", "kind": "pose", "thresholds": [5.0, 10.0, 20.0], "methods": [], "pairs": pairs}]}
+
+
+def test_the_command_compares_two_methods_of_one_report(tmp_path, capsys) -> None:
+    path = tmp_path / "eval.json"
+    path.write_text(json.dumps(_eval_report({"imp": [1.0, 3.0], "nnrt": [None, 3.0]})))
+    assert main([str(path), "--set", "wide", "--methods", "imp,nnrt", "--resamples", "100"]) == 0
+    out = capsys.readouterr().out
+    assert "wide, 2 pairs: a = imp, b = nnrt" in out
+    assert "AUC@5: a - b = +40.0" in out  # the hand-computed case above
+
+
+def test_the_command_compares_one_method_across_two_reports(tmp_path, capsys) -> None:
+    old, new = tmp_path / "old.json", tmp_path / "new.json"
+    old.write_text(json.dumps(_eval_report({"imp": [4.0, 2.0, None]})))
+    new.write_text(json.dumps(_eval_report({"imp": [4.0, 2.0, None]})))
+    assert main([str(old), str(new), "--set", "wide", "--methods", "imp"]) == 0
+    assert "AUC@10: a - b = +0.0  [+0.0, +0.0]" in capsys.readouterr().out
+
+
+def test_the_command_reports_bad_input_in_one_line(tmp_path, capsys) -> None:
+    good = tmp_path / "eval.json"
+    good.write_text(json.dumps(_eval_report({"imp": [1.0, 2.0], "nnrt": [2.0, 3.0]})))
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(_eval_report({"imp": [1.0]})))
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    cases = [
+        ([str(tmp_path / "missing.json"), "--set", "wide", "--methods", "imp,nnrt"], "report not found"),
+        ([str(broken), "--set", "wide", "--methods", "imp,nnrt"], "cannot read the report"),
+        ([str(good), "--set", "dark", "--methods", "imp,nnrt"], "no set 'dark'"),
+        ([str(good), "--set", "wide", "--methods", "imp,mnn"], "no method 'mnn'"),
+        ([str(good), "--set", "wide"], "needs --methods A,B"),
+        ([str(good), "--methods", "imp,nnrt"], "need --set"),
+        ([str(good), str(short), "--set", "wide", "--methods", "imp"], "same pairs (1 only in the first"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        captured = capsys.readouterr()
+        assert captured.out == "" and captured.err.count("\n") == 1 and message in captured.err, captured.err
