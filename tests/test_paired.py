@@ -82,6 +82,11 @@ def test_the_command_reports_bad_input_in_one_line(tmp_path, capsys) -> None:
     short.write_text(json.dumps(_eval_report({"imp": [1.0]})))
     broken = tmp_path / "broken.json"
     broken.write_text("{not json")
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]")
+    val_a, val_b = tmp_path / "val_a.json", tmp_path / "val_b.json"
+    val_a.write_text(json.dumps({"val_dir": "/cache/val_wide", "pair_errors": [[5000000, 1.0]]}))
+    val_b.write_text(json.dumps({"val_dir": "/cache/val_shift", "pair_errors": [[5000000, 2.0]]}))
     cases = [
         ([str(tmp_path / "missing.json"), "--set", "wide", "--methods", "imp,nnrt"], "report not found"),
         ([str(broken), "--set", "wide", "--methods", "imp,nnrt"], "cannot read the report"),
@@ -90,6 +95,9 @@ def test_the_command_reports_bad_input_in_one_line(tmp_path, capsys) -> None:
         ([str(good), "--set", "wide"], "needs --methods A,B"),
         ([str(good), "--methods", "imp,nnrt"], "need --set"),
         ([str(good), str(short), "--set", "wide", "--methods", "imp"], "same pairs (1 only in the first"),
+        ([str(listed), str(listed)], "not an imp eval or validate report"),
+        ([str(val_a), str(val_b)], "different caches"),  # the same seeds, different scenes
+        ([str(good), str(val_a)], "give one eval report, two eval reports, or two validation reports"),
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv

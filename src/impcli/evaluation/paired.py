@@ -101,11 +101,14 @@ def validation_errors(report: dict) -> dict[int, float]:
 
 def _read(path: str) -> dict:
     try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
+        report = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ImpError(f"report not found: {path}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ImpError(f"cannot read the report {path}: {exc}") from None
+    if not isinstance(report, dict):
+        raise ImpError(f"{path} is not an imp eval or validate report")
+    return report
 
 
 def _aligned(errors_a: dict, errors_b: dict) -> tuple[list[float], list[float]]:
@@ -133,9 +136,20 @@ def compare_reports(paths: Sequence[str], set_name: str | None = None, methods: 
         names = list(methods) * (2 // len(methods))
         sides = [(reports[0], names[0]), (reports[-1], names[1])]
         labels = names if len(reports) == 1 else [f"{names[0]} ({paths[0]})", f"{names[1]} ({paths[1]})"]
-        (errors_a, thresholds), (errors_b, _) = (eval_errors(r, set_name, m) for r, m in sides)
+        try:
+            (errors_a, thresholds), (errors_b, _) = (eval_errors(r, set_name, m) for r, m in sides)
+        except (KeyError, TypeError, ValueError):
+            raise ImpError("an eval report is incomplete (write it with imp eval --json)") from None
     elif len(reports) == 2 and not any("sets" in r for r in reports):
-        errors_a, errors_b = (validation_errors(r) for r in reports)
+        if reports[0].get("val_dir") != reports[1].get("val_dir"):
+            # Caches reuse seeds (each set starts its own range), so seeds alone could pair
+            # different scenes.
+            raise ImpError(f"the validation reports come from different caches: {reports[0].get('val_dir')} "
+                           f"and {reports[1].get('val_dir')}")
+        try:
+            errors_a, errors_b = (validation_errors(r) for r in reports)
+        except (TypeError, ValueError):
+            raise ImpError("a validation report is incomplete (write it with validate --json)") from None
         thresholds, labels = list(VALIDATION_THRESHOLDS), list(paths)
     else:
         raise ImpError("give one eval report, two eval reports, or two validation reports")

@@ -73,7 +73,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
             errors.append(np.inf)
         else:
             errors.append(max(angle_error_rotation(r.R, pair["R"]), angle_error_translation(r.t, pair["t"])))
-    report: dict = {"pairs": n}
+    report: dict = {"pairs": n, "val_dir": str(Path(val_dir).resolve())}
     if blocks:
         report["precision_per_block"] = (np.asarray(correct) / np.maximum(predicted, 1)).round(4).tolist()
         report["recall_per_block"] = (np.asarray(correct) / np.maximum(total, 1)).round(4).tolist()
