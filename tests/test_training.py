@@ -298,6 +298,7 @@ def test_validation_reports_compare_pair_by_pair(tiny_cache, random_weights, tmp
     written = json.loads(reports[0].read_text())
     assert [seed for seed, _ in written["pair_errors"]] == [1_000_000, 1_000_001]
     assert written["val_dir"] == str((tiny_cache / "val").resolve())
+    assert written["thresholds"] == [5.0, 10.0, 20.0]
     assert all(err is None or err >= 0 for _, err in written["pair_errors"])
     assert written["pose_auc_5_10_20"] == printed["pose_auc_5_10_20"]
 

@@ -29,8 +29,6 @@ import numpy as np
 from .. import ImpError
 from ..geometry.metrics import pose_auc
 
-VALIDATION_THRESHOLDS = (5.0, 10.0, 20.0)  # impcli.training.validate's pose AUC thresholds, degrees
-
 
 @dataclass(frozen=True)
 class PairedDifference:
@@ -92,11 +90,11 @@ def eval_errors(report: dict, set_name: str, method: str) -> tuple[dict[tuple[st
     return errors, [float(t) for t in chosen["thresholds"]]
 
 
-def validation_errors(report: dict) -> dict[int, float]:
-    """Per-pair errors of a ``python -m impcli.training.validate --json`` report, by seed."""
-    if "pair_errors" not in report:
+def validation_errors(report: dict) -> tuple[dict[int, float], list[float]]:
+    """Per-pair errors of a ``python -m impcli.training.validate --json`` report by seed, and its thresholds."""
+    if "pair_errors" not in report or "thresholds" not in report:
         raise ImpError("the validation report has no per-pair errors (write it with validate --json)")
-    return {int(seed): _error(err) for seed, err in report["pair_errors"]}
+    return {int(seed): _error(err) for seed, err in report["pair_errors"]}, [float(t) for t in report["thresholds"]]
 
 
 def _read(path: str) -> dict:
@@ -147,10 +145,10 @@ def compare_reports(paths: Sequence[str], set_name: str | None = None, methods: 
             raise ImpError(f"the validation reports come from different caches: {reports[0].get('val_dir')} "
                            f"and {reports[1].get('val_dir')}")
         try:
-            errors_a, errors_b = (validation_errors(r) for r in reports)
+            (errors_a, thresholds), (errors_b, _) = (validation_errors(r) for r in reports)
         except (TypeError, ValueError):
             raise ImpError("a validation report is incomplete (write it with validate --json)") from None
-        thresholds, labels = list(VALIDATION_THRESHOLDS), list(paths)
+        labels = list(paths)
     else:
         raise ImpError("give one eval report, two eval reports, or two validation reports")
     a, b = _aligned(errors_a, errors_b)

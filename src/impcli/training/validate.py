@@ -27,6 +27,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
              **options) -> dict:
     """Score `weights` on the first `num_pairs` pairs of the cache `val_dir`; options go to Matcher."""
     from ..datasets.cache import load_cache
+    from ..evaluation.evaluate import POSE_THRESHOLDS_DEG
     from ..features.base import Features
     from ..geometry.metrics import pose_auc
     from ..geometry.pose import angle_error_rotation, angle_error_translation
@@ -77,10 +78,11 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
     if blocks:
         report["precision_per_block"] = (np.asarray(correct) / np.maximum(predicted, 1)).round(4).tolist()
         report["recall_per_block"] = (np.asarray(correct) / np.maximum(total, 1)).round(4).tolist()
-    report["pose_auc_5_10_20"] = [round(a, 4) for a in pose_auc(errors, [5, 10, 20])]
+    report["pose_auc_5_10_20"] = [round(a, 4) for a in pose_auc(errors, POSE_THRESHOLDS_DEG)]
     report["pose_failures"] = int(np.sum(~np.isfinite(errors)))
     # null for a failure: inf is not JSON.
     report["pair_errors"] = [[s, float(e) if np.isfinite(e) else None] for s, e in zip(seeds, errors)]
+    report["thresholds"] = list(POSE_THRESHOLDS_DEG)  # of pose_auc_5_10_20, for a paired comparison
     return report
 
 
@@ -115,9 +117,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _write(report: dict, path: str) -> None:
+    from ..io.results import write_json_atomic
+
     try:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        write_json_atomic(path, report)
     except OSError as exc:
         raise ImpError(f"cannot write {path}: {exc.strerror or exc}") from None
 
