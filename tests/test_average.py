@@ -63,3 +63,21 @@ def test_average_refuses_runs_of_different_networks_or_starts(tmp_path, capsys) 
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("error: ") and "Traceback" not in err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_average_reads_each_file_once(tmp_path, monkeypatch) -> None:
+    # Soups of large checkpoints: reading each twice (network, then metadata) doubled the I/O.
+    config = IMPConfig(num_blocks=1)
+    for i in range(3):
+        _run(tmp_path / f"{i}.pt", config, seed=i)
+    reads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda path, *a, **k: reads.append(str(path)) or real_load(path, *a, **k))
+    average_models([tmp_path / f"{i}.pt" for i in range(3)])
+    assert sorted(reads) == sorted(str(tmp_path / f"{i}.pt") for i in range(3))
+
+
+def test_weights_meta_of_a_corrupt_file_is_a_clear_error(tmp_path) -> None:
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ImpError, match="cannot read matcher weights"):
+        weights_meta(tmp_path / "bad.pt")

@@ -258,8 +258,11 @@ def save_model(model: IMP, path: str | Path, meta: dict[str, Any] | None = None)
     tmp.replace(path)
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu") -> IMP:
-    """The one way weights are loaded. Any problem with the file is an ImpError."""
+def load_weights(path: str | Path, device: str | torch.device = "cpu") -> tuple[IMP, dict[str, Any]]:
+    """The one way weights are read: the network and its stored metadata, from one read.
+
+    Any problem with the file is an ImpError.
+    """
     path = Path(path)
     if not path.is_file():
         raise ImpError(f"matcher weights not found: {path}")
@@ -278,10 +281,15 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> IMP:
         raise ImpError(
             f"{path} does not fit the IMP network: {len(missing)} missing and {len(unexpected)} unexpected tensors"
         )
-    return model.to(device).eval()
+    meta = blob.get("meta", {})
+    return model.to(device).eval(), dict(meta) if isinstance(meta, dict) else {}
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> IMP:
+    """The network of a weights file (``load_weights`` without the metadata)."""
+    return load_weights(path, device)[0]
 
 
 def weights_meta(path: str | Path) -> dict[str, Any]:
     """The metadata stored with a weights file (empty when there is none)."""
-    blob = torch.load(Path(path), map_location="cpu", weights_only=True)
-    return dict(blob.get("meta", {}))
+    return load_weights(path)[1]

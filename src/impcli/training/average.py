@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from .. import ImpError
-from ..models.imp import IMP, load_model, save_model, weights_meta
+from ..models.imp import IMP, load_weights, save_model
 
 
 def _init_weights(meta: dict) -> str | None:
@@ -32,8 +32,8 @@ def average_models(paths: list[str | Path], allow_different_init: bool = False) 
     """
     if len(paths) < 2:
         raise ImpError("averaging needs at least two weight files")
-    models = [load_model(p) for p in paths]
-    metas = [weights_meta(p) for p in paths]
+    loaded = [load_weights(p) for p in paths]
+    models, metas = [m for m, _ in loaded], [meta for _, meta in loaded]
     config = models[0].config
     for path, model in zip(paths[1:], models[1:]):
         if model.config != config:
