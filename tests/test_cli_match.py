@@ -196,6 +196,17 @@ def test_version_and_help_do_not_import_torch():
     assert done.stdout.strip().startswith("imp (impcli) ")
 
 
+def test_python_dash_m_impcli_is_the_imp_command():
+    # For checkouts run with PYTHONPATH=src (a device machine, say), where no `imp` script exists.
+    done = subprocess.run([sys.executable, "-m", "impcli", "match", "--help"], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("Usage: imp match")
+    bad = subprocess.run([sys.executable, "-m", "impcli", "nonsense"], capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert bad.returncode == 2 and "No such command" in bad.stderr
+
+
 def test_info_reports_versions_and_weights(weights_env, monkeypatch, tmp_path):
     monkeypatch.setenv("IMPCLI_SUPERPOINT_WEIGHTS", str(tmp_path / "absent.pth"))
     result = run(["info", "--json"])

@@ -9,7 +9,11 @@ import numpy as np
 import pytest
 
 from impcli import ImpError
-from impcli.evaluation.paired import main, paired_auc_difference
+from impcli.evaluation.paired import (
+    main,
+    paired_auc_difference,
+    paired_mean_auc_difference,
+)
 
 
 def test_the_gap_on_the_given_pairs_is_computed_by_hand() -> None:
@@ -97,9 +101,48 @@ def test_the_command_reports_bad_input_in_one_line(tmp_path, capsys) -> None:
         ([str(good), str(short), "--set", "wide", "--methods", "imp"], "same pairs (1 only in the first"),
         ([str(listed), str(listed)], "not an imp eval or validate report"),
         ([str(val_a), str(val_b)], "different caches"),  # the same seeds, different scenes
-        ([str(good), str(val_a)], "give one eval report, two eval reports, or two validation reports"),
+        ([str(good), str(val_a)], "give one eval report, two eval reports, or validation reports two by two"),
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
         captured = capsys.readouterr()
         assert captured.out == "" and captured.err.count("\n") == 1 and message in captured.err, captured.err
+
+
+def test_the_gap_over_several_sets_is_the_gap_of_the_mean_of_their_aucs() -> None:
+    # Set 1: the hand-computed case above (+0.40 at AUC@5); set 2: the same errors on both sides (0).
+    (d,) = paired_mean_auc_difference([([1.0, 3.0], [math.inf, 3.0]), ([2.0, 4.0, 6.0], [2.0, 4.0, 6.0])], [5.0],
+                                      num_resamples=300)
+    assert d.difference == pytest.approx(0.20)
+    # Set 2 adds no spread: the largest resampled gap is set 1 drawing its first pair twice
+    # (AUC@5 0.9 against 0), halved by the mean over the two sets.
+    assert d.low <= d.difference <= d.high <= 0.45 + 1e-12
+    # One set is the one-set bootstrap, draw for draw.
+    rng = np.random.default_rng(4)
+    a, b = rng.uniform(0, 12, 50), rng.uniform(0, 12, 50)
+    assert paired_mean_auc_difference([(a, b)], [10], seed=3) == paired_auc_difference(a, b, [10], seed=3)
+    with pytest.raises(ImpError, match="no sets"):
+        paired_mean_auc_difference([], [10])
+
+
+def _validation_report(cache: str, errors: list) -> dict:
+    return {"val_dir": cache, "thresholds": [5.0, 10.0, 20.0],
+            "pair_errors": [[1000 + i, e] for i, e in enumerate(errors)]}
+
+
+def test_the_command_reads_validation_reports_two_by_two(tmp_path, capsys) -> None:
+    reports = {
+        "a_wide": _validation_report("/cache/wide", [1.0, 3.0]), "b_wide": _validation_report("/cache/wide", [None, 3.0]),
+        "a_shift": _validation_report("/cache/shift", [2.0, 4.0]), "b_shift": _validation_report("/cache/shift", [2.0, 4.0]),
+    }
+    for name, report in reports.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(report))
+    paths = [str(tmp_path / f"{n}.json") for n in ("a_wide", "b_wide", "a_shift", "b_shift")]
+    assert main(paths + ["--resamples", "100"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("mean over 2 sets, 4 pairs: a = ") and "AUC@5: a - b = +20.0" in out
+    # An odd count, or one set twice, is refused in one line.
+    for argv, message in [(paths[:3], "two by two"), (paths[:2] * 2, "a different cache")]:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err

@@ -1,0 +1,83 @@
+#!/bin/bash
+# One prepared training round for a GPU machine lent for a few minutes (weights/MODEL_CARD.md,
+# "The next levers"): build synthetic data on the machine's cores while the GPU trains on it,
+# and leave the weights and logs in OUT_DIR for the held-out rule to judge on a CPU afterwards.
+#
+#   bash tools/gpu_round.sh OUT_DIR [TEXTURES]
+#
+# Run from the repository root; nothing is installed (PYTHONPATH=src), so the machine needs
+# torch, opencv-python-headless, click, numpy, rich and pillow. TEXTURES is a folder of photos
+# (default ../shared/data/textures); on a device machine copy it into the checkout and carry it.
+#
+# What it trains, and why: the CPU runs saw a median of ~270 keypoints per sample in batches
+# of 4 (the smallest pair of each batch), against 2048 at test time, because bigger samples were
+# 2x slower per step there. A GPU affords batches of similar-sized pairs (--group-by-size) at
+# up to 1024 keypoints, a larger batch and fresh pairs. It fine-tunes INIT (default: the
+# shipped weights) with stage 3's recipe otherwise: default + wide-baseline pairs, half of
+# them cropped.
+#
+# Knobs (environment): MINUTES of training (default 5), BATCH (16), KEYPOINTS (1024), LR (1e-4),
+# NUM_TRAIN / NUM_WIDE / NUM_VAL pairs to build (6000 / 3000 / 100; seeds 10, 11 and 12 million on, never used by
+# the shipped data or any held-out set), WORKERS (all cores), DEVICE (auto), SEED (0), INIT,
+# PROBE_STEPS (20: steps timed first to size the run to MINUTES).
+set -euo pipefail
+
+OUT_DIR=${1:?usage: bash tools/gpu_round.sh OUT_DIR [TEXTURES]}
+TEXTURES=${2:-../shared/data/textures}
+MINUTES=${MINUTES:-5}
+BATCH=${BATCH:-16}
+KEYPOINTS=${KEYPOINTS:-1024}
+LR=${LR:-1e-4}
+NUM_TRAIN=${NUM_TRAIN:-6000}
+NUM_WIDE=${NUM_WIDE:-3000}
+NUM_VAL=${NUM_VAL:-100}
+WORKERS=${WORKERS:-$(nproc)}
+DEVICE=${DEVICE:-auto}
+SEED=${SEED:-0}
+INIT=${INIT:-weights/imp_rootsift.pt}
+PROBE_STEPS=${PROBE_STEPS:-20}
+CACHE=${CACHE:-/tmp/impcli-gpu-cache}
+
+export PYTHONPATH=src${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 OMP_WAIT_POLICY=PASSIVE
+PY=${PYTHON:-python3}
+[ -d "$TEXTURES" ] || { echo "error: texture folder not found: $TEXTURES" >&2; exit 2; }
+[ -f "$INIT" ] || { echo "error: starting weights not found: $INIT" >&2; exit 2; }
+mkdir -p "$OUT_DIR" "$CACHE"
+log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT_DIR/round.log"; }
+log "device $($PY -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")'), $WORKERS workers"
+
+# Data: small shards, so that training can start on the first ones; the trainer re-lists its
+# caches every 200 steps and picks up the rest as they land. Half the cores build each set.
+half=$(( WORKERS > 1 ? WORKERS / 2 : 1 ))
+$PY -m impcli.datasets.cache "$CACHE/val" --start 12000000 --num "$NUM_VAL" --workers "$WORKERS" --textures "$TEXTURES" \
+    --shard-size 10 2>>"$OUT_DIR/data.log"
+setsid $PY -m impcli.datasets.cache "$CACHE/train" --start 10000000 --num "$NUM_TRAIN" --workers "$half" \
+    --textures "$TEXTURES" --shard-size 50 2>>"$OUT_DIR/data.log" &
+builders=$!
+setsid $PY -m impcli.datasets.cache "$CACHE/wide" --start 11000000 --num "$NUM_WIDE" --workers "$half" \
+    --textures "$TEXTURES" --shard-size 50 --baseline 0.3 1.1 --max-rotation 60 2>>"$OUT_DIR/data.log" &
+builders="$builders $!"
+until ls "$CACHE"/train/*.npz >/dev/null 2>&1 && ls "$CACHE"/wide/*.npz >/dev/null 2>&1; do sleep 2; done
+log "first shards built; validation set of $NUM_VAL pairs"
+
+train() {  # out_dir steps
+  $PY -m impcli train --data "$CACHE/train" --data "$CACHE/wide" --val "$CACHE/val" --init "$INIT" --out "$1" \
+      --steps "$2" --batch-size "$BATCH" --keypoints "$KEYPOINTS" --group-by-size --crop 0.5 --lr "$LR" \
+      --warmup 50 --decay-start 0.5 --device "$DEVICE" --seed "$SEED" --val-every "$2"
+}
+
+# Size the run to the time budget from a short probe (the first steps include start-up, so
+# the estimate errs on the short side).
+train "$CACHE/probe" "$PROBE_STEPS" > "$OUT_DIR/probe.log" 2>&1
+per_step=$($PY -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(max(x['sec_per_step'] for x in r if 'sec_per_step' in x))" "$CACHE/probe/log.jsonl")
+steps=$($PY -c "import sys; print(max(10, int(float(sys.argv[1]) * 60 / float(sys.argv[2]))))" "$MINUTES" "$per_step")
+log "probe: ${per_step}s a step; training $steps steps (about $MINUTES min)"
+
+# The run folder stays out of OUT_DIR: its resumable checkpoint (optimizer state) is 3x the
+# weights, too large to bring back from a device machine.
+train "$CACHE/run" "$steps" > "$OUT_DIR/train.log" 2>&1
+log "trained; $(ls "$CACHE"/train/*.npz "$CACHE"/wide/*.npz | wc -l) shards of 50 pairs built by then"
+for pid in $builders; do kill -- -"$pid" 2>/dev/null || true; done  # each builder and its pool
+wait 2>/dev/null || true
+cp "$CACHE/run/model.pt" "$CACHE/run/log.jsonl" "$CACHE/run/train_config.json" "$OUT_DIR/"
+log "weights: $OUT_DIR/model.pt"
