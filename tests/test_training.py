@@ -181,6 +181,22 @@ def test_imp_train_refuses_a_cache_of_other_features(tiny_cache, tmp_path) -> No
     assert "rootsift features, not superpoint" in result.output and "Traceback" not in result.output
 
 
+def test_imp_train_out_of_memory_is_one_line_with_advice(tiny_cache, tmp_path, monkeypatch) -> None:
+    from click.testing import CliRunner
+
+    import impcli.training.run as run_module
+    from impcli.cli.main import cli
+
+    def exhausted(*args, **kwargs):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    monkeypatch.setattr(run_module, "run_training", exhausted)
+    result = CliRunner().invoke(cli, ["train", "--data", str(tiny_cache / "train"), "--out", str(tmp_path / "r"),
+                                      "--batch-size", "16", "--keypoints", "1024", "--steps", "1"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "out of memory on cpu at --batch-size 16 --keypoints 1024: lower either" in result.output
+
+
 def test_trainer_fine_tunes_from_weights(tiny_cache, tmp_path) -> None:
     pairs = load_cache(tiny_cache / "train")
     base = Trainer(small_config(tiny_cache, tmp_path / "base", 1), pairs, log=lambda s: None)

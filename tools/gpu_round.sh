@@ -67,11 +67,19 @@ train() {  # out_dir steps
 }
 
 # Size the run to the time budget from a short probe (the first steps include start-up, so
-# the estimate errs on the short side).
-train "$CACHE/probe" "$PROBE_STEPS" > "$OUT_DIR/probe.log" 2>&1
+# the estimate errs on the short side). Memory grows with BATCH x KEYPOINTS^2 (attention and
+# Sinkhorn per block): 16 x 1024 in float32 outgrew 24 GiB on a CPU. A probe that runs out of
+# memory is tried again with half the batch.
+until train "$CACHE/probe" "$PROBE_STEPS" > "$OUT_DIR/probe.log" 2>&1; do
+  if [ "$BATCH" -gt 1 ] && grep -qi "out of memory" "$OUT_DIR/probe.log"; then
+    BATCH=$(( BATCH / 2 )); rm -rf "$CACHE/probe"; log "out of memory: batch $BATCH"
+  else
+    log "the probe failed:"; tail -n 5 "$OUT_DIR/probe.log" | tee -a "$OUT_DIR/round.log"; exit 1
+  fi
+done
 per_step=$($PY -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(max(x['sec_per_step'] for x in r if 'sec_per_step' in x))" "$CACHE/probe/log.jsonl")
 steps=$($PY -c "import sys; print(max(10, int(float(sys.argv[1]) * 60 / float(sys.argv[2]))))" "$MINUTES" "$per_step")
-log "probe: ${per_step}s a step; training $steps steps (about $MINUTES min)"
+log "probe: ${per_step}s a step at batch $BATCH; training $steps steps (about $MINUTES min)"
 
 # The run folder stays out of OUT_DIR: its resumable checkpoint (optimizer state) is 3x the
 # weights, too large to bring back from a device machine.

@@ -76,6 +76,16 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
         crop_probability=crop_probability, crop_min_fraction=crop_min_fraction,
         model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
     )
-    path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,
-                        feature_weights=feature_weights, log=lambda line: click.echo(line, err=True))
+    import torch
+
+    from .. import ImpError
+    from ..devices import resolve_device
+
+    try:
+        path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,
+                            feature_weights=feature_weights, log=lambda line: click.echo(line, err=True))
+    except torch.OutOfMemoryError:
+        # Memory grows with the batch and the square of the keypoint count (attention, Sinkhorn).
+        raise ImpError(f"out of memory on {resolve_device(device)} at --batch-size {batch_size} --keypoints {num_keypoints}: lower "
+                       "either; the same command resumes from the last checkpoint") from None
     click.echo(f"weights: {path}")
