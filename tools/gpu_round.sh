@@ -11,15 +11,20 @@
 #
 # What it trains, and why: the CPU runs saw a median of ~270 keypoints per sample in batches
 # of 4 (the smallest pair of each batch), against 2048 at test time, because bigger samples were
-# 2x slower per step there. A GPU affords batches of similar-sized pairs (--group-by-size) at
-# up to 1024 keypoints, a larger batch and fresh pairs. It fine-tunes INIT (default: the
-# shipped weights) with stage 3's recipe otherwise: default + wide-baseline pairs, half of
-# them cropped.
+# 2x slower per step there, and 2000 steps in all. A GPU affords batches of similar-sized pairs
+# (--group-by-size) at up to 1024 keypoints, a larger batch, fresh pairs and more steps.
+# By default it trains FROM SCRATCH (INIT=scratch, T = 6, lr 3e-4, 200 warm-up steps, decay over
+# the last 30 %) on default + wide-baseline pairs, half of them cropped. Fine-tuning the shipped
+# weights further on this data lost held-out accuracy twice on the CPU (model card, round H:
+# this script's recipe at batch 8, 250 steps, lost 4.4 AUC@10 on default pairs), so
+# INIT=weights/imp_rootsift.pt (lr 1e-4, 50 warm-up steps, decay over the last half) is there
+# to try, not the default.
 #
-# Knobs (environment): MINUTES of training (default 5), BATCH (16), KEYPOINTS (1024), LR (1e-4),
-# NUM_TRAIN / NUM_WIDE / NUM_VAL pairs to build (6000 / 3000 / 100; seeds 10, 11 and 12 million on, never used by
-# the shipped data or any held-out set), WORKERS (all cores), DEVICE (auto), SEED (0), INIT,
-# PROBE_STEPS (20: steps timed first to size the run to MINUTES).
+# Knobs (environment): MINUTES of training (default 5), BATCH (16), KEYPOINTS (1024), LR,
+# NUM_TRAIN / NUM_WIDE / NUM_VAL pairs to build (6000 / 3000 / 100; seeds 10, 11 and 12
+# million on, never used by the shipped data or any held-out set), WORKERS (all cores),
+# DEVICE (auto), SEED (0), INIT (scratch or a weights file), PROBE_STEPS (20: steps timed first
+# to size the run to MINUTES).
 set -euo pipefail
 
 OUT_DIR=${1:?usage: bash tools/gpu_round.sh OUT_DIR [TEXTURES]}
@@ -27,24 +32,28 @@ TEXTURES=${2:-../shared/data/textures}
 MINUTES=${MINUTES:-5}
 BATCH=${BATCH:-16}
 KEYPOINTS=${KEYPOINTS:-1024}
-LR=${LR:-1e-4}
 NUM_TRAIN=${NUM_TRAIN:-6000}
 NUM_WIDE=${NUM_WIDE:-3000}
 NUM_VAL=${NUM_VAL:-100}
 WORKERS=${WORKERS:-$(nproc)}
 DEVICE=${DEVICE:-auto}
 SEED=${SEED:-0}
-INIT=${INIT:-weights/imp_rootsift.pt}
+INIT=${INIT:-scratch}
+if [ "$INIT" = scratch ]; then
+  LR=${LR:-3e-4}; schedule=(--blocks 6 --warmup 200 --decay-start 0.7)
+else
+  LR=${LR:-1e-4}; schedule=(--init "$INIT" --warmup 50 --decay-start 0.5)
+fi
 PROBE_STEPS=${PROBE_STEPS:-20}
 CACHE=${CACHE:-/tmp/impcli-gpu-cache}
 
 export PYTHONPATH=src${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 OMP_WAIT_POLICY=PASSIVE
 PY=${PYTHON:-python3}
 [ -d "$TEXTURES" ] || { echo "error: texture folder not found: $TEXTURES" >&2; exit 2; }
-[ -f "$INIT" ] || { echo "error: starting weights not found: $INIT" >&2; exit 2; }
+[ "$INIT" = scratch ] || [ -f "$INIT" ] || { echo "error: starting weights not found: $INIT" >&2; exit 2; }
 mkdir -p "$OUT_DIR" "$CACHE"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT_DIR/round.log"; }
-log "device $($PY -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")'), $WORKERS workers"
+log "device $($PY -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")'), $WORKERS workers; init $INIT, lr $LR, batch $BATCH, $KEYPOINTS keypoints"
 
 # Data: small shards, so that training can start on the first ones; the trainer re-lists its
 # caches every 200 steps and picks up the rest as they land. Half the cores build each set.
@@ -61,9 +70,9 @@ until ls "$CACHE"/train/*.npz >/dev/null 2>&1 && ls "$CACHE"/wide/*.npz >/dev/nu
 log "first shards built; validation set of $NUM_VAL pairs"
 
 train() {  # out_dir steps
-  $PY -m impcli train --data "$CACHE/train" --data "$CACHE/wide" --val "$CACHE/val" --init "$INIT" --out "$1" \
+  $PY -m impcli train --data "$CACHE/train" --data "$CACHE/wide" --val "$CACHE/val" --out "$1" "${schedule[@]}" \
       --steps "$2" --batch-size "$BATCH" --keypoints "$KEYPOINTS" --group-by-size --crop 0.5 --lr "$LR" \
-      --warmup 50 --decay-start 0.5 --device "$DEVICE" --seed "$SEED" --val-every "$2"
+      --device "$DEVICE" --seed "$SEED" --val-every "$2"
 }
 
 # Size the run to the time budget from a short probe (the first steps include start-up, so
