@@ -194,17 +194,16 @@ def compare_reports(paths: Sequence[str], set_name: str | None = None, methods: 
     Several sets (validation reports two by two): the gap in the mean of the per-set AUCs.
     """
     reports = [_read(p) for p in paths]
-    if not reports:
+    is_eval = ["sets" in r for r in reports]
+    if not reports or (all(is_eval) and len(reports) > 2):
         raise ImpError("give one eval report (two methods) or two reports")
-    if all("sets" in r for r in reports) and len(reports) <= 2:
+    if all(is_eval):
         labels, groups, thresholds = _compare_evals(reports, paths, set_name, methods)
-    elif len(reports) >= 2 and not any("sets" in r for r in reports):
+    elif len(reports) >= 2 and not any(is_eval):
         labels, groups, thresholds = _compare_validations(reports, paths)
-    elif all("sets" in r for r in reports):
-        raise ImpError("give one eval report (two methods) or two reports")
     else:
         raise ImpError("give one eval report, two eval reports, or validation reports two by two")
-    diffs = paired_mean_auc_difference([(a, b) for a, b in groups], thresholds, **bootstrap)
+    diffs = paired_mean_auc_difference(groups, thresholds, **bootstrap)
     return labels[0], labels[1], sum(len(a) for a, _ in groups), diffs
 
 
