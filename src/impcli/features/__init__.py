@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import importlib
 import os
+from typing import TYPE_CHECKING
 
 from .. import ImpError
-from .base import Extractor, Features
+
+if TYPE_CHECKING:
+    from .base import Extractor, Features
 
 # name -> (module in this package, class name)
 _REGISTRY: dict[str, tuple[str, str]] = {
@@ -34,12 +37,25 @@ def get_extractor(
     `weights` is the weight file of learned extractors; types without weights ignore it,
     as CPU-only types ignore `device`.
     """
+    return extractor_class(name).from_options(max_keypoints=max_keypoints, device=device, weights=weights)
+
+
+def extractor_class(name: str) -> type:
+    """The class registered as `name` (imports its module); ImpError for an unknown name."""
     key = str(name).strip().lower()
     if key not in _REGISTRY:
         raise ImpError(f"unknown feature type {name!r}; known: {', '.join(EXTRACTORS)}")
     module_name, class_name = _REGISTRY[key]
-    extractor_class = getattr(importlib.import_module(f".{module_name}", __name__), class_name)
-    return extractor_class.from_options(max_keypoints=max_keypoints, device=device, weights=weights)
+    return getattr(importlib.import_module(f".{module_name}", __name__), class_name)
 
 
-__all__ = ["EXTRACTORS", "Extractor", "Features", "get_extractor"]
+def __getattr__(name: str):
+    # Lazy, so that reading EXTRACTORS (the CLI's choices) does not import OpenCV and numpy.
+    if name in ("Extractor", "Features"):
+        from . import base
+
+        return getattr(base, name)
+    raise AttributeError(name)
+
+
+__all__ = ["EXTRACTORS", "Extractor", "Features", "extractor_class", "get_extractor"]
