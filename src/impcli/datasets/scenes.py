@@ -39,6 +39,7 @@ import numpy as np
 from .. import ImpError
 from ..io.pairs import read_pairs
 from .cache import CACHE_VERSION, check_spec, record_from_views, shard_name, write_shard
+from .safe_npz import load_npz
 
 PathLike = str | os.PathLike
 
@@ -116,10 +117,9 @@ def read_scene_info(path: PathLike, root: PathLike, min_overlap: float = 0.1,
     """The pairs of one D2-Net / LoFTR MegaDepth ``scene_info`` file whose overlap lies in
     [min_overlap, max_overlap]; image and depth paths are relative to ``root``."""
     path, root = Path(path), Path(root)
-    try:
-        info = dict(np.load(path, allow_pickle=True))
-    except Exception as exc:  # numpy raises several types for bad files
-        raise ImpError(f"cannot read scene info {path}: {exc.__class__.__name__}") from None
+    # Object arrays (paths, per-image arrays, None) without arbitrary unpickling: these files
+    # come from third parties, and a pickle can run any command.
+    info = load_npz(path, "scene info")
     for key in ("image_paths", "depth_paths", "intrinsics", "poses"):
         if key not in info:
             raise ImpError(f"{path} is not a MegaDepth scene info file (no {key})")

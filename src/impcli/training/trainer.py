@@ -132,9 +132,13 @@ class Trainer:
     def _resume(self) -> None:
         if not self.checkpoint_path.exists():
             return
-        blob = torch.load(self.checkpoint_path, map_location=self.device, weights_only=False)
-        self.model.load_state_dict(blob["model"])
-        self.optimizer.load_state_dict(blob["optimizer"])
+        blob = load_checkpoint(self.checkpoint_path, self.device)
+        try:
+            self.model.load_state_dict(blob["model"])
+            self.optimizer.load_state_dict(blob["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise ImpError(f"{self.checkpoint_path} is a checkpoint of another network or optimizer "
+                           f"({str(exc).strip().splitlines()[0]}); use another --out folder") from None
         self.step = int(blob["step"])
         self.rng.bit_generator.state = blob["rng"]
         torch.set_rng_state(blob["torch_rng"])
@@ -268,6 +272,31 @@ class Trainer:
     def export(self, path: Path) -> None:
         meta = {"train_config": config_dict(self.cfg), "step": self.step}
         save_model(self.model, path, meta)
+
+
+#: What a checkpoint holds; everything is a tensor or a plain value, so it loads with weights_only.
+CHECKPOINT_KEYS = ("model", "optimizer", "step", "rng", "torch_rng", "config")
+
+
+def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
+    """A training checkpoint, unpickled with weights_only=True: tensors and plain values only.
+
+    A checkpoint is a file in the run folder that anyone with write access could replace;
+    full unpickling would run whatever code it names. ImpError (one line) for anything else.
+    """
+    try:
+        blob = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many types for a bad file
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if "weights_only" in str(exc) or "Unsupported global" in str(exc):
+            reason = "it holds objects other than tensors and plain values, refused unread"
+        raise ImpError(f"not a training checkpoint: {path} ({reason}); delete it to start afresh") from None
+    if not isinstance(blob, dict):
+        raise ImpError(f"not a training checkpoint: {path} (holds a {type(blob).__name__}, not a dict)")
+    missing = [key for key in CHECKPOINT_KEYS if key not in blob]
+    if missing:
+        raise ImpError(f"not a training checkpoint: {path} (missing key {', '.join(missing)})")
+    return blob
 
 
 def _keypoint_count(pair: dict) -> int:
