@@ -17,7 +17,8 @@ from rich.console import Console
 
 from impcli import ImpError
 from impcli.cli.eval import eval_command
-from impcli.evaluation.evaluate import build_methods, evaluate, parse_method, parse_methods
+from impcli.evaluation.evaluate import evaluate
+from impcli.evaluation.methods import build_methods, parse_method, parse_methods
 from impcli.evaluation.pairs import HomographyPair, PosePair, parse_pair, read_pairs
 from impcli.evaluation.report import report_to_dict, set_table, write_json
 from impcli.geometry.metrics import pose_auc

@@ -55,7 +55,7 @@ _SHARD_GLOB = "shard_*.npz"
 class CacheSpec:
     """What a cache is made of; shards from different specs must not be mixed in one folder."""
 
-    texture_dir: str
+    texture_dir: str | None  # None: procedural textures only
     max_keypoints: int
     size: tuple[int, int]
     extractor: str = "rootsift"
@@ -193,18 +193,18 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
 
     ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say);
-    ``repeated`` the probability that a surface carries a repeated pattern (facades, tiles).
+    ``repeated`` the probability that a surface carries a repeated pattern (facades, tiles);
+    ``texture_dir`` a folder of photographs, or None for procedural textures only.
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
     and an interrupted build resumes where it stopped (existing shards are skipped).
     """
-    from .synthetic import default_texture_dir
-
     repeated = repeated_probability(repeated)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tex = Path(texture_dir) if texture_dir is not None else default_texture_dir()
-    spec = CacheSpec(str(tex.resolve()), int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
+    # No folder: procedural textures only, recorded as null so no folder can match it.
+    tex = str(Path(texture_dir).resolve()) if texture_dir is not None else None
+    spec = CacheSpec(tex, int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
                      cameras=cameras, repeated=repeated)
     check_spec(out, spec.to_json())

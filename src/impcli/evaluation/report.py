@@ -14,8 +14,8 @@ from rich.console import Console
 from rich.table import Table
 
 from .. import ImpError
-from .evaluate import EvalReport, MethodSummary, PairRecord, SetReport
 from .pairs import POSE
+from .scoring import EvalReport, MethodSummary, PairRecord, SetReport
 
 
 def _threshold_label(value: float, kind: str) -> str:
@@ -85,6 +85,9 @@ def _record_dict(record: PairRecord) -> dict[str, Any]:
 
 def _summary_dict(summary: MethodSummary, thresholds: tuple[float, ...]) -> dict[str, Any]:
     d = asdict(summary)
+    for key in ("precision_per_block", "recall_per_block"):  # only where the set has them
+        if d[key] is None:
+            del d[key]
     d["auc"] = {f"{t:g}": a for t, a in zip(thresholds, summary.auc)}
     return d
 

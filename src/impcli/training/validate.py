@@ -27,7 +27,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
              **options) -> dict:
     """Score `weights` on the first `num_pairs` pairs of the cache `val_dir`; options go to Matcher."""
     from ..datasets.cache import load_cache
-    from ..evaluation.evaluate import POSE_THRESHOLDS_DEG
+    from ..evaluation.scoring import POSE_THRESHOLDS_DEG
     from ..features.base import Features
     from ..geometry.metrics import pose_auc
     from ..geometry.pose import angle_error_rotation, angle_error_translation
@@ -87,7 +87,7 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
 
 
 def _parse_option(text: str) -> tuple[str, object]:
-    from ..evaluation.evaluate import parse_value
+    from ..evaluation.methods import parse_value
 
     key, _, value = text.partition("=")
     return key.strip(), parse_value(value)

@@ -1,0 +1,222 @@
+"""The methods an evaluation compares: IMP / EIMP through the Matcher, and nearest-neighbour baselines.
+
+A method is named by a spec ("imp", "nnrt:ratio=0.9", "imp:early_stop=false") or a (name,
+options) tuple; every method of one run sees the same keypoints and, for the baselines, the
+same robust estimator and threshold as the Matcher.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+
+from .. import ImpError
+from ..devices import resolve_device
+from ..features import get_extractor
+from ..features.base import Features
+from ..io.images import load_image
+from ..models.imp import IMP
+from ..models.nearest_neighbor import mutual_nn, nn_ratio
+from ..pipeline.geometry import estimate_pose, ransac_threshold_px
+from ..pipeline.matcher import Matcher
+from ..pipeline.options import MatcherOptions
+
+PathLike = Union[str, os.PathLike]
+
+LEARNED = ("imp", "eimp")
+BASELINES = ("mnn", "nnrt")
+DEFAULT_METHODS = ("imp", "eimp", "mnn", "nnrt")
+
+# Options that must be the same for every method, or the keypoints would differ.
+_SHARED_OPTIONS = {"features", "mode", "max_keypoints", "resize", "device"}
+_LEARNED_OPTIONS = {f.name for f in fields(MatcherOptions)} - _SHARED_OPTIONS
+_BASELINE_OPTIONS = {"mnn": set(), "nnrt": {"ratio", "mutual"}}
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A method to evaluate: a display name, a base method and its options."""
+
+    name: str
+    base: str  # one of LEARNED or BASELINES
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def learned(self) -> bool:
+        return self.base in LEARNED
+
+
+def parse_value(text: str) -> Any:
+    """'true' / 'false' / 'none', an int, a float, or the text itself."""
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered == "none":
+        return None
+    for convert in (int, float):
+        try:
+            return convert(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _check_options(name: str, base: str, options: dict[str, Any]) -> None:
+    allowed = _LEARNED_OPTIONS if base in LEARNED else _BASELINE_OPTIONS[base]
+    unknown = sorted(set(options) - allowed)
+    if unknown:
+        hint = ", ".join(sorted(allowed)) or "none"
+        raise ImpError(f"method {name!r}: unknown option(s) {', '.join(unknown)} for {base} (allowed: {hint})")
+
+
+def parse_method(spec: Union[str, tuple[str, dict[str, Any]], MethodSpec]) -> MethodSpec:
+    """A method from "imp", "nnrt:ratio=0.9", "imp:early_stop=false:pose_guided=false",
+    or a (name, options) tuple such as ("imp-noearly", {"mode": "imp", "early_stop": False})."""
+    if isinstance(spec, MethodSpec):
+        name, base, options = spec.name, spec.base, dict(spec.options)
+    elif isinstance(spec, str):
+        name = spec.strip()
+        base, *assignments = [part.strip() for part in name.split(":")]
+        options = {}
+        for assignment in assignments:
+            key, sep, value = assignment.partition("=")
+            if not sep or not key.strip():
+                raise ImpError(f"method {spec!r}: expected option=value, got {assignment!r}")
+            options[key.strip()] = parse_value(value)
+    elif isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[1], dict):
+        name, options = str(spec[0]), dict(spec[1])
+        base = str(options.pop("mode", name))
+    else:
+        raise ImpError(f"cannot read a method from {spec!r}; give a name or a (name, options) tuple")
+    base = base.lower()
+    if base not in LEARNED + BASELINES:
+        raise ImpError(f"method {name!r}: unknown method {base!r}; choose from {', '.join(LEARNED + BASELINES)}")
+    _check_options(name, base, options)
+    return MethodSpec(name=name, base=base, options=options)
+
+
+def parse_methods(specs: Union[str, Iterable[Any]]) -> list[MethodSpec]:
+    """parse_method for each (a string is a comma-separated list); a name may appear only once."""
+    if isinstance(specs, str):
+        specs = [part for part in specs.split(",") if part.strip()]
+    methods = [parse_method(s) for s in specs]
+    if not methods:
+        raise ImpError("no methods to evaluate")
+    names = [m.name for m in methods]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ImpError(f"method names must be unique: {', '.join(repeated)}")
+    return methods
+
+
+@dataclass
+class Outcome:
+    """What a method produced for one pair; R, t only when intrinsics were given."""
+
+    matches: np.ndarray
+    R: np.ndarray | None
+    t: np.ndarray | None
+    blocks: int
+    time_s: float
+    flags: list[str] = field(default_factory=list)
+
+
+class LearnedMethod:
+    """IMP or EIMP through the Matcher: its own loop, final estimate and timing."""
+
+    def __init__(self, spec: MethodSpec, matcher: Matcher):
+        self.spec = spec
+        self.matcher = matcher
+
+    def match(self, f0: Features, f1: Features, K0: np.ndarray | None, K1: np.ndarray | None) -> Outcome:
+        result = self.matcher.match_features(f0, f1, K0, K1)
+        blocks = sum(1 for entry in result.iterations if "block" in entry)
+        return Outcome(result.matches, result.R, result.t, blocks, result.timing["match_s"], list(result.flags))
+
+
+class BaselineMethod:
+    """Mutual NN or NN + ratio test, then the same robust estimator as the Matcher."""
+
+    def __init__(self, spec: MethodSpec, options: MatcherOptions, device: str):
+        self.spec = spec
+        self.options = options
+        self.device = resolve_device(device)
+
+    def _nearest_neighbours(self, f0: Features, f1: Features) -> np.ndarray:
+        if self.spec.base == "mnn":
+            matches, _ = mutual_nn(f0.descriptors, f1.descriptors, device=self.device)
+        else:
+            ratio = float(self.spec.options.get("ratio", 0.8))
+            mutual = bool(self.spec.options.get("mutual", False))
+            matches, _ = nn_ratio(f0.descriptors, f1.descriptors, ratio=ratio, mutual=mutual, device=self.device)
+        return matches
+
+    def match(self, f0: Features, f1: Features, K0: np.ndarray | None, K1: np.ndarray | None) -> Outcome:
+        start = time.perf_counter()
+        matches = self._nearest_neighbours(f0, f1)
+        R = t = None
+        flags: list[str] = []
+        if K0 is not None and K1 is not None:
+            x0, x1 = f0.keypoints[matches[:, 0]], f1.keypoints[matches[:, 1]]
+            threshold = ransac_threshold_px(f0.image_size, f1.image_size, self.options.ransac_threshold)
+            estimate = estimate_pose(
+                x0, x1, f0.image_size, f1.image_size, K0, K1, threshold, self.options.ransac_confidence
+            )
+            R, t = estimate.geometry.R, estimate.geometry.t
+            if estimate.geometry.flag:
+                flags.append(f"no_geometry:{estimate.geometry.flag}")
+        return Outcome(matches, R, t, 0, time.perf_counter() - start, flags)
+
+
+Method = Union[LearnedMethod, BaselineMethod]
+
+
+def check_matcher_options(options: dict[str, Any]) -> None:
+    unknown = sorted(set(options) - _LEARNED_OPTIONS)
+    if unknown:
+        raise ImpError(f"unknown matcher option(s): {', '.join(unknown)}")
+
+
+def build_methods(
+    specs: Sequence[MethodSpec],
+    features: str,
+    max_keypoints: int,
+    resize: int | None,
+    device: str,
+    weights: PathLike | None,
+    model: IMP | None,
+    matcher_options: dict[str, Any],
+) -> list[Method]:
+    """A Matcher per learned method (options: the shared ones, then the method's own)."""
+    shared = dict(features=features, max_keypoints=max_keypoints, resize=resize, device=device)
+    baseline_options = MatcherOptions(**shared, **matcher_options)
+    methods: list[Method] = []
+    for spec in specs:
+        if spec.learned:
+            options = {**matcher_options, **spec.options}
+            matcher = Matcher(mode=spec.base, weights=weights, model=model, **shared, **options)
+            methods.append(LearnedMethod(spec, matcher))
+        else:
+            methods.append(BaselineMethod(spec, baseline_options, device))
+    return methods
+
+
+def feature_extractor(
+    methods: Sequence[Method], features: str, max_keypoints: int, resize: int | None, device: str
+) -> Callable[[Path], Features]:
+    """The extraction every method shares: a Matcher's own when there is one.
+
+    Baselines alone need no matcher weights, so they get the same extractor built the way
+    the Matcher builds it.
+    """
+    for method in methods:
+        if isinstance(method, LearnedMethod):
+            return method.matcher.extract
+    extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(resolve_device(device)))
+    return lambda path: extractor.extract(load_image(path, resize=resize))
