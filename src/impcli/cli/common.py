@@ -10,14 +10,18 @@ import contextlib
 import functools
 import os
 import sys
+from dataclasses import fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, Sequence, TypeVar
 
 import click
 
-from ..pipeline.options import CANDIDATES, GUIDES, MODES, MatcherOptions
+from ..features import EXTRACTORS as FEATURES
+from ..pipeline.options import MatcherOptions
 
 if TYPE_CHECKING:
+    from dataclasses import Field
+
     import numpy as np
     from rich.console import Console
 
@@ -113,99 +117,91 @@ def spinner(message: str, quiet: bool = False) -> Iterator[Any]:
 
 
 # --- matcher options ---------------------------------------------------------------------------
-
-FEATURES = ("rootsift", "superpoint")
-DEVICES = ("auto", "cpu", "cuda")
-
-_MATCHER_OPTIONS = [
-    click.option("--features", type=click.Choice(FEATURES), default="rootsift", show_default=True,
-                 help="Local features to extract."),
-    click.option("--mode", type=click.Choice(MODES), default="imp", show_default=True,
-                 help="imp: iterative matching and pose; eimp: adds adaptive pooling (faster)."),
-    click.option("--max-keypoints", type=click.IntRange(min=1), default=2048, show_default=True,
-                 help="Keypoints kept per image (strongest first)."),
-    click.option("--resize", type=click.IntRange(min=0), default=1024, show_default=True,
-                 help="Long image side used for extraction, in pixels; 0 keeps the original size."),
-    click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True,
-                 help="auto uses CUDA when available."),
-    click.option("--threads", type=click.IntRange(min=1), default=None,
-                 help="CPU threads for torch and OpenCV (default: their own choice)."),
-    click.option("--weights", type=str, default=None, metavar="PATH",
-                 help="Matcher weights file or folder (default: $IMPCLI_MATCHER_WEIGHTS, weights/, "
-                      "~/.cache/impcli)."),
-    click.option("--feature-weights", type=str, default=None, metavar="PATH",
-                 help="Feature extractor weights (SuperPoint's superpoint_v1.pth)."),
-    click.option("--num-blocks", type=click.IntRange(min=1), default=None,
-                 help="Run at most this many network blocks (default: all)."),
-    click.option("--match-threshold", type=click.FloatRange(0.0, 1.0), default=None,
-                 help="Minimum match probability theta_m (default: the model's, 0.2)."),
-    click.option("--ransac-threshold", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
-                 show_default=True,
-                 help="Robust estimator threshold in pixels at 640 px, scaled with image size."),
-    click.option("--no-early-stop", is_flag=True, help="Run every block even when the pose has converged."),
-    click.option("--no-pose-guided", is_flag=True, help="Skip the final pose-guided matching."),
-    click.option("--min-stop-inliers", type=click.IntRange(min=0), default=MatcherOptions.min_stop_inliers,
-                 show_default=True,
-                 help="Early stop only on a pose with at least this many inliers (0: the paper's test)."),
-    click.option("--guide-with", type=click.Choice(GUIDES), default=MatcherOptions.guide_with, show_default=True,
-                 help="Block estimate whose F gates pose-guided matching (last: the paper's)."),
-    click.option("--min-pool-keypoints", type=click.IntRange(min=0), default=MatcherOptions.min_pool_keypoints,
-                 show_default=True, help="EIMP: a set of at most this many keypoints is not pruned."),
-    click.option("--pool-candidates", type=click.Choice(CANDIDATES), default=MatcherOptions.pool_candidates,
-                 show_default=True,
-                 help="EIMP: keypoints that stay by their best match's probability, or by matchability "
-                      "(keeps more, slower)."),
-]
-
-#: The keyword arguments `matcher_options` adds to a command.
-MATCHER_KEYS = (
-    "features", "mode", "max_keypoints", "resize", "device", "threads", "weights", "feature_weights",
-    "num_blocks", "match_threshold", "ransac_threshold", "no_early_stop", "no_pose_guided",
-    "min_stop_inliers", "guide_with", "min_pool_keypoints", "pool_candidates",
-)
+# Built from MatcherOptions' fields: an option is declared there once (default, range, choices,
+# help) and every matching command gets it here.
 
 
-def matcher_options(func: F) -> F:
-    """Add every option of `Matcher` to a command (as keyword arguments named in MATCHER_KEYS)."""
-    for option in reversed(_MATCHER_OPTIONS):
-        func = option(func)
-    return func
+def _option_type(f: "Field[Any]", base: type) -> Any:
+    meta = f.metadata
+    choices = meta["cli_choices"] or meta["choices"]
+    if choices is not None:
+        return click.Choice(choices)
+    low, high = meta["minimum"], meta["maximum"]
+    if base is int:
+        return click.IntRange(min=low, max=high) if low is not None or high is not None else int
+    if base is float:
+        if low is None and high is None:
+            return float
+        return click.FloatRange(min=low, max=high, min_open=meta["min_open"])
+    return str
+
+
+def _click_option(f: "Field[Any]", base: type, default: Any) -> Callable[[F], F]:
+    """The click option of one MatcherOptions field; its keyword argument is the field's name."""
+    name = "--" + f.name.replace("_", "-")
+    help_text = f.metadata["help"]
+    if base is bool:
+        if default is None:  # three states: on, off, or the mode's choice
+            return click.option(f"{name}/--no-{name[2:]}", f.name, default=None, help=help_text)
+        if default:
+            return click.option(f"--no-{name[2:]}", f.name, is_flag=True, flag_value=False, default=True,
+                                help=f.metadata["off_help"] or help_text)
+        return click.option(name, f.name, is_flag=True, flag_value=True, default=False, help=help_text)
+    return click.option(name, f.name, type=_option_type(f, base), default=default,
+                        show_default=default is not None, metavar=f.metadata["metavar"], help=help_text)
+
+
+def _field_base_types() -> dict[str, type]:
+    """Each field's type without None: `int | None` -> int."""
+    import types
+    import typing
+
+    base: dict[str, type] = {}
+    for name, hint in typing.get_type_hints(MatcherOptions).items():
+        args = [a for a in typing.get_args(hint) if a is not type(None)] if isinstance(hint, types.UnionType) else [hint]
+        base[name] = args[0]
+    return base
+
+
+def matcher_options(func: F | None = None, *, only: Sequence[str] | None = None,
+                    defaults: dict[str, Any] | None = None) -> Any:
+    """Add MatcherOptions' fields to a command as options (keyword arguments named as the fields).
+
+    `only` picks some fields (a command whose other settings come from elsewhere); `defaults`
+    overrides a field's command-line default. Usable bare (`@matcher_options`) or called.
+    """
+    def decorate(f: F) -> F:
+        base = _field_base_types()
+        chosen = [x for x in fields(MatcherOptions) if only is None or x.name in only]
+        for spec in reversed(chosen):
+            default = (defaults or {}).get(spec.name, spec.metadata["cli_default"])
+            f = _click_option(spec, base[spec.name], default)(f)
+        return f
+
+    return decorate(func) if func is not None else decorate
+
+
+#: The keyword arguments `matcher_options` adds to a command: every MatcherOptions field.
+MATCHER_KEYS = tuple(f.name for f in fields(MatcherOptions))
 
 
 def pop_matcher_options(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Take the matcher options out of a command's keyword arguments."""
-    return {key: kwargs.pop(key) for key in MATCHER_KEYS}
+    """Take the matcher options out of a command's keyword arguments (field name -> value)."""
+    return {key: kwargs.pop(key) for key in MATCHER_KEYS if key in kwargs}
 
 
-def build_matcher(options: dict[str, Any]) -> "Matcher":
+def build_matcher(options: dict[str, Any] | MatcherOptions) -> "Matcher":
     """A Matcher from the values of `matcher_options` (ImpError for bad weights or devices)."""
     from ..pipeline.matcher import Matcher
 
-    threads = options["threads"]
-    if threads:
+    if not isinstance(options, MatcherOptions):
+        options = MatcherOptions(**options)
+    if options.threads:
         import cv2
 
         # Matcher sets torch's thread count; OpenCV (SIFT, RANSAC) has its own pool.
-        cv2.setNumThreads(int(threads))
-    return Matcher(
-        features=options["features"],
-        mode=options["mode"],
-        max_keypoints=options["max_keypoints"],
-        resize=options["resize"] or None,
-        device=options["device"],
-        weights=options["weights"] or None,
-        threads=threads,
-        feature_weights=options["feature_weights"] or None,
-        num_blocks=options["num_blocks"],
-        match_threshold=options["match_threshold"],
-        ransac_threshold=options["ransac_threshold"],
-        early_stop=not options["no_early_stop"],
-        pose_guided=not options["no_pose_guided"],
-        min_stop_inliers=options["min_stop_inliers"],
-        guide_with=options["guide_with"],
-        min_pool_keypoints=options["min_pool_keypoints"],
-        pool_candidates=options["pool_candidates"],
-    )
+        cv2.setNumThreads(int(options.threads))
+    return Matcher(options)
 
 
 def check_output_path(path: str | None, option: str) -> None:

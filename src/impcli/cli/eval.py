@@ -10,6 +10,7 @@ from typing import Any
 import click
 
 from .. import ImpError
+from .common import matcher_options
 
 
 @click.command("eval")
@@ -21,22 +22,18 @@ from .. import ImpError
     help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test); options after "
     "colons, e.g. imp:early_stop=false or nnrt:ratio=0.9.",
 )
-@click.option("--max-keypoints", default=2048, show_default=True, type=click.IntRange(min=1))
-@click.option("--resize", default=1024, show_default=True, type=click.IntRange(min=0),
-              help="Long image side for extraction; 0 keeps the original size.")
-@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or auto.")
-@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Matcher weights (default: the usual search for imp_rootsift.pt).")
+@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights"), defaults={"device": "cpu"})
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write summaries and per-pair records here.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def eval_command(
     set_dirs: tuple[Path, ...],
     methods: str,
+    features: str,
     max_keypoints: int,
     resize: int,
     device: str,
-    weights: Path | None,
+    weights: str | None,
     json_path: Path | None,
     quiet: bool,
 ) -> None:
@@ -53,7 +50,7 @@ def eval_command(
 
     # Piped output (logs, CI) would otherwise be cut at 80 columns.
     console = Console() if sys.stdout.isatty() else Console(width=160)
-    options = dict(methods=methods, max_keypoints=max_keypoints, resize=resize or None,
+    options = dict(methods=methods, features=features, max_keypoints=max_keypoints, resize=resize or None,
                    device=device, weights=weights)
     try:
         report = _run(evaluate, list(set_dirs), options, console, quiet)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from ..features import EXTRACTORS, extractor_class
+from ..pipeline.options import MatcherOptions
 from .common import user_errors
 
 
@@ -22,7 +24,7 @@ from .common import user_errors
 @click.option("--textures", type=click.Path(exists=True, file_okay=False), default=None,
               help="Folder of photographs used as textures (default ../shared/data/textures).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes for building data.")
-@click.option("--features", type=click.Choice(["rootsift", "superpoint"]), default="rootsift", show_default=True,
+@click.option("--features", type=click.Choice(EXTRACTORS), default=MatcherOptions.features, show_default=True,
               help="Feature type the matcher is trained for.")
 @click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Your superpoint_v1.pth, for --features superpoint.")
@@ -74,7 +76,7 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
         init_weights=init_weights, seed=seed, device=device, threads=threads, val_every=val_every,
         loss=LossWeights(use_pose=not no_pose_loss), group_by_size=group_by_size,
         crop_probability=crop_probability, crop_min_fraction=crop_min_fraction,
-        model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=256 if features == "superpoint" else 128),
+        model=IMPConfig(features=features, num_blocks=num_blocks, descriptor_dim=extractor_class(features).descriptor_dim),
     )
     import torch
 

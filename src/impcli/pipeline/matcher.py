@@ -55,43 +55,37 @@ class Matcher:
     Holds only what does not change between calls (options, extractor, network weights).
     """
 
-    def __init__(
-        self,
-        features: str = "rootsift",
-        mode: str = "imp",
-        max_keypoints: int = 2048,
-        resize: int | None = 1024,
-        device: str = "cpu",
-        weights: str | os.PathLike | None = None,
-        threads: int | None = None,
-        feature_weights: str | os.PathLike | None = None,
-        model: IMP | None = None,
-        **options: Any,
-    ):
-        MatcherOptions.check_names(options)
-        self.options = MatcherOptions(
-            features=features, mode=mode, max_keypoints=max_keypoints, resize=resize, device=device,
-            threads=threads, **options,
-        )
-        if threads:
-            torch.set_num_threads(int(threads))
+    def __init__(self, options: MatcherOptions | None = None, *, model: IMP | None = None, **changes: Any):
+        """`Matcher(MatcherOptions(...))`, or keyword arguments naming MatcherOptions fields
+        (`Matcher(mode="eimp", max_keypoints=1024)`), or both (the keywords win).
+
+        `model` (a loaded IMP) takes the place of the weights file.
+        """
+        if options is None:
+            options = MatcherOptions()
+        elif not isinstance(options, MatcherOptions):
+            raise ImpError(f"Matcher takes a MatcherOptions or keyword arguments, not {type(options).__name__}")
+        self.options = options.replace(**changes) if changes else options
+        o = self.options
+        if o.threads:
+            torch.set_num_threads(int(o.threads))
         # Trained assignments are sharp: their tails underflow into denormal floats, which
         # x86 CPUs compute 10-100x slower. Flushing them to zero changes no match.
         torch.set_flush_denormal(True)
-        self.device = resolve_device(device)
+        self.device = resolve_device(o.device)
         if model is None:
-            self.weights_path: Path | None = find_matcher_weights(features, weights)
+            self.weights_path: Path | None = find_matcher_weights(o.features, o.weights)
             model = load_model(self.weights_path, self.device)
         else:
             self.weights_path = None
             model = model.to(self.device).eval()
         self.model = model
-        if model.config.features != features:
+        if model.config.features != o.features:
             raise ImpError(
-                f"the matcher weights are for {model.config.features!r} features, not {features!r}"
+                f"the matcher weights are for {model.config.features!r} features, not {o.features!r}"
             )
-        self.extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(self.device),
-                                       weights=feature_weights)
+        self.extractor = get_extractor(o.features, max_keypoints=o.max_keypoints, device=str(self.device),
+                                       weights=o.feature_weights)
         if self.extractor.descriptor_dim != model.config.descriptor_dim:
             raise ImpError("the matcher weights do not fit the descriptor size of the features")
 

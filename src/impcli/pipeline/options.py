@@ -1,81 +1,129 @@
-"""Options of the test-time procedure (the network's own settings are in IMPConfig)."""
+"""Options of the test-time procedure (the network's own settings are in IMPConfig).
+
+`MatcherOptions` is the one place a matcher option is declared: its default, its range or
+choices and its help text live in the field's metadata, the command-line options of every
+matching command are built from those fields (`impcli.cli.common.matcher_options`), and
+`Matcher` validates against the same metadata. Adding an option means adding one field.
+
+This module imports no numpy, torch or OpenCV: `imp --help` reads it.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from typing import Any, Sequence
 
 from .. import ImpError
+from ..features import EXTRACTORS
 
 MODES = ("imp", "eimp")
 GUIDES = ("most_inliers", "last")
 CANDIDATES = ("best_match", "matchability")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    choices: Sequence[str] | None = None,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    min_open: bool = False,
+    cli_default: Any = MISSING,
+    metavar: str | None = None,
+    recorded: bool = True,
+    off_help: str | None = None,
+    cli_choices: Sequence[str] | None = None,
+) -> Any:
+    """A MatcherOptions field with what the CLI and the validation need to know about it.
+
+    minimum / maximum bound a number (min_open: the minimum itself is not allowed);
+    cli_default is the command line's default where it differs from the API's, cli_choices its
+    choices where the API takes more (devices such as "cuda:1"); off_help is the help of the
+    `--no-...` flag of an option that is on by default;
+    recorded=False keeps the field out of `to_dict` (where to load weights from is recorded
+    as the resolved path, not as the request).
+    """
+    metadata = {
+        "help": help,
+        "choices": tuple(choices) if choices is not None else None,
+        "minimum": minimum,
+        "maximum": maximum,
+        "min_open": min_open,
+        "cli_default": default if cli_default is MISSING else cli_default,
+        "metavar": metavar,
+        "recorded": recorded,
+        "off_help": off_help,
+        "cli_choices": tuple(cli_choices) if cli_choices is not None else None,
+    }
+    return field(default=default, metadata=metadata)
 
 
 @dataclass
 class MatcherOptions:
     """How matching runs. Each paper component can be switched off alone (for ablations)."""
 
-    features: str = "rootsift"
-    mode: str = "imp"  # "imp" or "eimp" (adds adaptive pooling)
-    max_keypoints: int = 2048
-    resize: int | None = 1024
-    device: str = "cpu"
-    threads: int | None = None
-    num_blocks: int | None = None  # T; None = all trained blocks
-    match_threshold: float | None = None  # theta_m; None = the model's
-    early_stop: bool = True
-    pose_threshold_deg: float = 1.5  # theta_P
-    first_pose_block: int = 3  # poses are estimated after this block (1-based) and later
-    # The stop test only fires on a pose with at least this many inliers (0: the paper's test).
+    features: str = option("rootsift", "Local features to extract.", choices=EXTRACTORS)
+    mode: str = option("imp", "imp: iterative matching and pose; eimp: adds adaptive pooling (faster).",
+                       choices=MODES)
+    max_keypoints: int = option(2048, "Keypoints kept per image (strongest first).", minimum=1)
+    resize: int | None = option(1024, "Long image side used for extraction, in pixels; 0 keeps the original size.",
+                                minimum=0)
+    device: str = option("cpu", "auto uses CUDA when available.", cli_choices=DEVICES, cli_default="auto")
+    threads: int | None = option(None, "CPU threads for torch and OpenCV (default: their own choice).", minimum=1)
+    weights: str | None = option(
+        None, "Matcher weights file or folder (default: $IMPCLI_MATCHER_WEIGHTS, the bundled weights, "
+              "~/.cache/impcli).", metavar="PATH", recorded=False)
+    feature_weights: str | None = option(
+        None, "Feature extractor weights (SuperPoint's superpoint_v1.pth).", metavar="PATH", recorded=False)
+    num_blocks: int | None = option(None, "Run at most this many network blocks T (default: all).", minimum=1)
+    match_threshold: float | None = option(
+        None, "Minimum match probability theta_m (default: the model's, 0.2).", minimum=0.0, maximum=1.0)
+    early_stop: bool = option(True, "Stop once the pose has converged.",
+                              off_help="Run every block even when the pose has converged.")
+    pose_threshold_deg: float = option(1.5, "Early stop: largest change of R and t direction (theta_P, degrees).",
+                                       minimum=0.0, min_open=True)
+    first_pose_block: int = option(3, "Poses are estimated after this block (1-based) and later.", minimum=1)
     # Two poses from a handful of inliers can agree and both be wrong. With guide_with below it
     # lifted held-out pose AUC@10 by 1.4 (IMP) and 1.3 (EIMP) points (weights/MODEL_CARD.md).
-    min_stop_inliers: int = 30
-    pose_guided: bool = True
-    # Sampson gate of pose-guided matching as a fraction of the long image side:
-    # 8 px at 640 px (DESIGN pilot), i.e. 12.8 px at 1024 px (the paper's 12 px).
-    guided_threshold: float = 8.0 / 640.0
-    # Sinkhorn iterations on the gated assignment (0: the paper's plain mask). 10 lifted pose
-    # AUC@10 on held-out synthetic pairs from 38.7 to 39.9 (weights/MODEL_CARD.md).
-    guided_renormalize: int = 10
-    # Which block estimate gates pose-guided matching: "last" (the paper) or "most_inliers"
-    # (when the pose has not settled, the last block's is not the best supported one).
-    guide_with: str = "most_inliers"
-    pooling: bool | None = None  # None = on for eimp, off for imp
-    pose_uncertainty: bool = True  # scale theta_m by the inlier ratio when pooling
-    # Sets this small are not pruned. DESIGN.md says 256; 512 raised EIMP's held-out pose AUC@10
-    # from 38.2 to 38.6 (no set down by more than 0.7) at the same speed at 2k+ keypoints,
-    # where sets stay larger (weights/MODEL_CARD.md).
-    min_pool_keypoints: int = 512
-    # Pooling candidates: "best_match" (the paper's matched keypoints: best-partner probability
-    # >= theta_m * r) or "matchability" (1 - dustbin probability, DESIGN.md's reading). At 2k
-    # keypoints best_match ran at 0.54x IMP-all against 0.81x, with pose AUC@10 within 1 point of
-    # IMP on every dev pose set (README, Performance).
-    pool_candidates: str = "best_match"
-    # Robust estimator threshold in px for an image whose long side is 640 px, scaled with
-    # the image size (SuperGlue's protocol uses 1 px at 640 px).
-    ransac_threshold: float = 1.0
-    ransac_confidence: float = 0.9999
+    min_stop_inliers: int = option(
+        30, "Early stop only on a pose with at least this many inliers (0: the paper's test).", minimum=0)
+    pose_guided: bool = option(True, "Finish with pose-guided matching.",
+                               off_help="Skip the final pose-guided matching.")
+    # 8 px at 640 px (the design pilot), i.e. 12.8 px at 1024 px (the paper's 12 px).
+    guided_threshold: float = option(
+        8.0 / 640.0, "Pose-guided matching: Sampson gate as a fraction of the long image side.",
+        minimum=0.0, min_open=True)
+    # 10 lifted pose AUC@10 on held-out synthetic pairs from 38.7 to 39.9 (weights/MODEL_CARD.md).
+    guided_renormalize: int = option(
+        10, "Pose-guided matching: Sinkhorn iterations on the gated assignment (0: the paper's plain mask).",
+        minimum=0)
+    # When the pose has not settled, the last block's estimate is not the best supported one.
+    guide_with: str = option("most_inliers", "Block estimate whose F gates pose-guided matching (last: the paper's).",
+                             choices=GUIDES)
+    pooling: bool | None = option(None, "Adaptive pooling between blocks (default: on for eimp, off for imp).")
+    pose_uncertainty: bool = option(True, "EIMP: scale theta_m by the inlier ratio when pooling.",
+                                    off_help="EIMP: pool with theta_m as it is, not scaled by the inlier ratio.")
+    # The paper's floor is 256; 512 raised EIMP's held-out pose AUC@10 from 38.2 to 38.6 (no set
+    # down by more than 0.7) at the same speed at 2k+ keypoints (weights/MODEL_CARD.md).
+    min_pool_keypoints: int = option(512, "EIMP: a set of at most this many keypoints is not pruned.", minimum=0)
+    # At 2k keypoints best_match ran at 0.54x IMP-all against 0.81x, with pose AUC@10 within
+    # 1 point of IMP on every dev pose set (README, Performance).
+    pool_candidates: str = option(
+        "best_match", "EIMP: keypoints that stay by their best match's probability, or by matchability "
+                      "(keeps more, slower).", choices=CANDIDATES)
+    # SuperGlue's protocol uses 1 px at 640 px.
+    ransac_threshold: float = option(
+        1.0, "Robust estimator threshold in pixels at 640 px, scaled with image size.", minimum=0.0, min_open=True)
+    ransac_confidence: float = option(0.9999, "Robust estimator confidence.", minimum=0.0, maximum=1.0,
+                                      min_open=True)
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ImpError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
-        if self.max_keypoints < 1:
-            raise ImpError("max_keypoints must be at least 1")
-        if self.resize is not None and self.resize < 0:
-            raise ImpError("resize must be positive (or 0 for no resizing)")
-        if self.num_blocks is not None and self.num_blocks < 1:
-            raise ImpError("num_blocks must be at least 1")
-        if self.pool_candidates not in CANDIDATES:
-            raise ImpError(f"pool_candidates must be one of {', '.join(CANDIDATES)}")
-        if self.min_pool_keypoints < 0:
-            raise ImpError("min_pool_keypoints must be at least 0")
-        if self.guide_with not in GUIDES:
-            raise ImpError(f"guide_with must be one of {', '.join(GUIDES)}")
-        if self.min_stop_inliers < 0:
-            raise ImpError("min_stop_inliers must be at least 0")
-        if self.first_pose_block < 1:
-            raise ImpError("first_pose_block must be at least 1")
+        if self.resize == 0:
+            self.resize = None  # 0 keeps the original size, as on the command line
+        for f in fields(self):
+            _check_value(f.name, getattr(self, f.name), f.metadata)
 
     @classmethod
     def check_names(cls, names) -> None:
@@ -84,6 +132,11 @@ class MatcherOptions:
         unknown = sorted(set(names) - known)
         if unknown:
             raise ImpError(f"unknown matcher option {', '.join(unknown)}; choose from {', '.join(sorted(known))}")
+
+    def replace(self, **changes: Any) -> "MatcherOptions":
+        """A copy with `changes` applied (validated; ImpError for an unknown name)."""
+        self.check_names(changes)
+        return MatcherOptions(**{**asdict(self), **changes})
 
     def theta_m(self, model_threshold: float) -> float:
         """The match threshold in force: this option's, or else the model's."""
@@ -94,4 +147,23 @@ class MatcherOptions:
         return self.mode == "eimp" if self.pooling is None else self.pooling
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The options that describe how matching ran (JSON-ready), for results and caches."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata.get("recorded", True)}
+
+
+def _check_value(name: str, value: Any, meta: Any) -> None:
+    """ImpError unless `value` fits the field's choices and range (None means 'default')."""
+    if value is None:
+        return
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ImpError(f"unknown {name} {value!r}; choose one of {', '.join(choices)}")
+    low, high = meta.get("minimum"), meta.get("maximum")
+    if low is None and high is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ImpError(f"{name} must be a number, not {value!r}")
+    if low is not None and (value < low or (meta.get("min_open") and value == low)):
+        raise ImpError(f"{name} must be {'above' if meta.get('min_open') else 'at least'} {low}, not {value}")
+    if high is not None and value > high:
+        raise ImpError(f"{name} must be at most {high}, not {value}")
