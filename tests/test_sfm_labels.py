@@ -1,0 +1,127 @@
+"""Training labels from an SfM model: tracks give matches, projections give unmatched keypoints."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from impcli import ImpError
+from impcli.datasets.sfm import (
+    COLMAP_OFFSET,
+    PairCandidate,
+    SfmModel,
+    SfmView,
+    covisible_pairs,
+    draw_pairs,
+    label_pair,
+    relative_pose,
+    rotation_angle_deg,
+    sfm_records,
+)
+from impcli.features.base import Features
+
+
+def _rotation_y(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def _view(name: str, R: np.ndarray, t: np.ndarray, keypoints: np.ndarray, ids: np.ndarray) -> SfmView:
+    # f = 100, principal point (50, 50) in COLMAP's convention, 100 x 100 pixels.
+    return SfmView(name, "SIMPLE_PINHOLE", np.array([100.0, 50.0, 50.0]), (100, 100), R, t,
+                   np.asarray(keypoints, np.float64), np.asarray(ids, np.int64))
+
+
+@pytest.fixture()
+def model() -> SfmModel:
+    """Two cameras at the origin and 1 unit to the right, looking down +z at points at depth 10.
+
+    Point 1 at (0, 0, 10) lands at (50, 50) in a and (40, 50) in b; point 2 at (2, 0, 10) at
+    (70, 50) and (60, 50); point 3 at (-4.5, 0, 10) at (5, 50) in a and outside b (x = -5).
+    """
+    points = {1: np.array([0.0, 0.0, 10.0]), 2: np.array([2.0, 0.0, 10.0]), 3: np.array([-4.5, 0.0, 10.0]),
+              4: np.array([1.0, 2.0, 10.0])}
+    t_b = np.array([-1.0, 0.0, 0.0])  # camera centre at x = +1
+    a = _view("a.jpg", np.eye(3), np.zeros(3),
+              # kp0: point 1 | kp1: point 2 | kp2: point 3 | kp3: untriangulated | kp4: point 4, 5 px off
+              [[50, 50], [70, 50], [5, 50], [20, 20], [60 + 5, 70]], [1, 2, 3, -1, 4])
+    b = _view("b.jpg", np.eye(3), t_b,
+              # kp0: point 2 | kp1: point 1 | kp2: a keypoint of no track near point 4's projection
+              [[60, 50], [40, 50], [52, 72]], [2, 1, -1])
+    return SfmModel({"a.jpg": a, "b.jpg": b}, points)
+
+
+def test_projection_by_hand(model: SfmModel) -> None:
+    uv, front = model.views["b.jpg"].project(np.array([[0.0, 0.0, 10.0], [0.0, 0.0, -10.0]]))
+    np.testing.assert_allclose(uv[0], [40.0, 50.0])
+    assert front.tolist() == [True, False]
+
+
+def test_tracks_are_matches_and_projections_decide_unmatched(model: SfmModel) -> None:
+    labels = label_pair(model, "a.jpg", "b.jpg", match_px=3.0, unmatched_px=8.0)
+    assert sorted(map(tuple, labels.matches.tolist())) == [(0, 1), (1, 0)]
+    # kp2 of a: its point falls outside b. kp3: no 3D point, ignored. kp4: 5 px from its own
+    # point's reprojection in a (over 3 px), ignored.
+    assert labels.unmatched0.tolist() == [False, False, True, False, False]
+    # Every keypoint of b is matched or untriangulated: nothing is surely unmatched.
+    assert labels.unmatched1.tolist() == [False, False, False]
+
+
+def test_a_visible_point_is_unmatched_only_far_from_every_keypoint(model: SfmModel) -> None:
+    a = model.views["a.jpg"]
+    a.keypoints[4] = [60.0, 70.0]  # now on point 4: (1, 2, 10) lands at (60, 70) in a, (50, 70) in b
+    # b's keypoint (52, 72) of no track is 2.83 px from that projection: maybe a counterpart.
+    assert not label_pair(model, "a.jpg", "b.jpg", unmatched_px=8.0).unmatched0[4]
+    assert label_pair(model, "a.jpg", "b.jpg", unmatched_px=2.5).unmatched0[4]
+
+
+def test_relative_pose_and_rotation() -> None:
+    a = _view("a", np.eye(3), np.zeros(3), np.zeros((0, 2)), np.zeros(0))
+    b = _view("b", _rotation_y(30.0), np.array([0.0, 0.0, 1.0]), np.zeros((0, 2)), np.zeros(0))
+    R, t = relative_pose(a, b)
+    np.testing.assert_allclose(R, _rotation_y(30.0))
+    np.testing.assert_allclose(t, [0.0, 0.0, 1.0])
+    assert rotation_angle_deg(R) == pytest.approx(30.0)
+
+
+def test_pairs_are_drawn_across_rotation_bins() -> None:
+    candidates = [PairCandidate(f"a{i}", f"b{i}", 100, 5.0) for i in range(20)]
+    candidates += [PairCandidate(f"w{i}", f"x{i}", 40, 50.0) for i in range(3)]
+    picked = draw_pairs(candidates, max_pairs=6, seed=0)
+    assert len(picked) == 6
+    assert sum(c.rotation_deg > 40 for c in picked) == 3  # every wide pair, not 6 easy ones
+    assert draw_pairs(candidates, 6, seed=0) == picked
+    assert len(draw_pairs(candidates, 100)) == 23
+
+
+def test_covisible_pairs(model: SfmModel) -> None:
+    (pair,) = covisible_pairs(model, min_shared=2)
+    assert (pair.name0, pair.name1, pair.shared_points) == ("a.jpg", "b.jpg", 2)
+    assert covisible_pairs(model, min_shared=3) == []
+
+
+def test_records_carry_our_keypoints_and_refuse_others(model: SfmModel) -> None:
+    def features(name: str) -> Features:
+        v = model.views[name]
+        n = len(v.keypoints)
+        return Features((v.keypoints - COLMAP_OFFSET).astype(np.float32), np.ones(n, np.float32),
+                        np.zeros((n, 8), np.float32), v.size)
+
+    (record,) = sfm_records(model, [PairCandidate("a.jpg", "b.jpg", 2, 5.7)], features)
+    np.testing.assert_allclose(record["K0"], [[100, 0, 49.5], [0, 100, 49.5], [0, 0, 1]])
+    np.testing.assert_allclose(record["t"], [-1.0, 0.0, 0.0])
+    assert len(record["matches"]) == 2
+
+    def shifted(name: str) -> Features:
+        f = features(name)
+        return Features(f.keypoints + 2.0, f.scores, f.descriptors, f.image_size)
+
+    with pytest.raises(ImpError, match="not those the model was built from"):
+        sfm_records(model, [PairCandidate("a.jpg", "b.jpg", 2, 5.7)], shifted)
+
+
+def test_unsupported_camera_models_are_refused() -> None:
+    with pytest.raises(ImpError, match="OPENCV_FISHEYE"):
+        SfmView("x", "OPENCV_FISHEYE", np.zeros(8), (10, 10), np.eye(3), np.zeros(3), np.zeros((0, 2)), np.zeros(0))
