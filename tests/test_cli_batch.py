@@ -20,10 +20,10 @@ from click.testing import CliRunner
 
 from conftest import DATA, FAST_OPTIONS
 from impcli import ImpError
+from impcli.batch import FeatureStore, MatchStore, pair_filename
 from impcli.cli.main import cli
 from impcli.features.base import Features
 from impcli.io.pairs import read_pairs
-from impcli.io.results import FeatureStore, MatchStore, pair_filename
 
 ALL_MUTUAL = ["--match-threshold", "0"]
 GT_LINE = (DATA / "pairs_with_gt.txt").read_text().strip().splitlines()[0]

@@ -2,17 +2,16 @@
 
 The run has three stages: extract the features of every image not yet in features.h5, match
 every pair not yet complete in matches.h5, and (with --colmap) export everything to a COLMAP
-database. Each image and each pair is written as soon as it is done, so an interrupted run
-resumes where it stopped. A bad image or pair is written to failures.txt and the run goes on.
+database. The engine is the library's (:mod:`impcli.batch`); this command parses the options,
+calls it, and draws its progress and summary with rich.
 """
 
 from __future__ import annotations
 
 import contextlib
 import signal
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator
 
 import click
 
@@ -30,14 +29,7 @@ from .common import (
 )
 
 if TYPE_CHECKING:
-    from ..io.pairs import PairEntry
-    from ..io.results import FeatureStore, MatchStore
-    from ..pipeline.matcher import Matcher
-    from ..pipeline.result import MatchResult
-
-FEATURES_FILE = "features.h5"
-MATCHES_FILE = "matches.h5"
-FAILURES_FILE = "failures.txt"
+    from ..batch import BatchCounts
 
 EXAMPLES = """
 \b
@@ -61,41 +53,35 @@ in pairs-file format, and the exit status is 2.
 """
 
 
-# --- bookkeeping -----------------------------------------------------------------------------
+# --- progress --------------------------------------------------------------------------------
 
 
-class FailureLog:
-    """failures.txt: `name0 name1  # reason`, one line per failed pair, written as it happens.
+class _RichStages:
+    """The library's progress reports drawn as rich bars, one per stage."""
 
-    The format is a pairs file, so the failures can be rerun once fixed. The log of an
-    earlier run is removed at the start: its pairs are retried.
-    """
+    def __init__(self, bars: Any):
+        self.bars = bars
+        self.task: Any = None
 
-    def __init__(self, path: Path):
-        self.path = path
-        self.count = 0
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
+    def start(self, stage: str, total: int) -> None:
+        self.task = self.bars.add_task(stage, total=total, note="")
 
-    def add(self, entry: "PairEntry", reason: str) -> None:
-        line = " ".join(str(reason).split())  # one line, whatever the message
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(f"{entry.name0} {entry.name1}  # {line}\n")
-        self.count += 1
+    def update(self, note: str) -> None:
+        self.bars.update(self.task, note=note)
+
+    def advance(self) -> None:
+        self.bars.advance(self.task)
 
 
-@dataclass
-class BatchCounts:
-    """What a run did, for the closing summary."""
+def _progress(quiet: bool) -> Any:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    images: int = 0
-    images_cached: int = 0
-    images_failed: int = 0
-    pairs: int = 0
-    matched: int = 0
-    skipped: int = 0
-    failed: int = 0
-    bad_images: dict[str, str] = field(default_factory=dict)
+    console = stderr_console(quiet)
+    return Progress(
+        TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[note]}"),
+        console=console, disable=quiet or not console.is_terminal,
+    )
 
 
 @contextlib.contextmanager
@@ -116,165 +102,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _progress(quiet: bool) -> Any:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    console = stderr_console(quiet)
-    return Progress(
-        TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[note]}"),
-        console=console, disable=quiet or not console.is_terminal,
-    )
-
-
-# --- settings that must match to reuse earlier results ----------------------------------------
-
-
-def feature_settings(matcher: "Matcher", options: dict[str, Any]) -> dict[str, Any]:
-    o = matcher.options
-    return {"features": o.features, "max_keypoints": o.max_keypoints, "resize": o.resize,
-            "feature_weights": options["feature_weights"]}
-
-
-def match_settings(matcher: "Matcher") -> dict[str, Any]:
-    """The matcher's configuration, minus what does not change results (device, threads)."""
-    settings = {k: v for k, v in matcher.options.to_dict().items() if k not in ("device", "threads")}
-    settings["model"] = matcher.model.config.to_dict()
-    settings["weights"] = str(matcher.weights_path) if matcher.weights_path else None
-    return settings
-
-
-# --- the stages ------------------------------------------------------------------------------
-
-
-def image_names(entries: Sequence["PairEntry"]) -> list[str]:
-    """Every image of the pairs once, in order of first appearance."""
-    return list(dict.fromkeys(name for entry in entries for name in entry.names))
-
-
-def extract_all(matcher: "Matcher", store: "FeatureStore", images: Path, names: Sequence[str],
-                progress: Any, counts: BatchCounts) -> None:
-    """Features of every image not yet in the store; failures are remembered per image."""
-    todo = [name for name in names if name not in store]
-    counts.images, counts.images_cached = len(names), len(names) - len(todo)
-    task = progress.add_task("features", total=len(todo), note="")
-    for name in todo:
-        progress.update(task, note=name)
-        try:
-            store.write(name, matcher.extract(images / name))
-        except Exception as exc:  # noqa: BLE001 - one bad image must not stop the batch
-            counts.bad_images[name] = _reason(exc)
-            counts.images_failed += 1
-        progress.advance(task)
-    progress.update(task, note="")
-
-
-def _reason(exc: BaseException) -> str:
-    from .. import ImpError
-
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    if isinstance(exc, ImpError):
-        return text
-    # Not a user error: keep the type so that the bug can be reported.
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
-def match_all(matcher: "Matcher", features: "FeatureStore", matches: "MatchStore", images: Path,
-              entries: Sequence["PairEntry"], json_dir: Path | None, failures: FailureLog,
-              progress: Any, counts: BatchCounts) -> None:
-    """Match every pair not yet complete; write each result (and its JSON) as it comes."""
-    from ..io.results import pair_filename, write_json_atomic
-
-    counts.pairs = len(entries)
-    task = progress.add_task("matching", total=len(entries), note="")
-    for entry in entries:
-        json_path = json_dir / pair_filename(entry.name0, entry.name1) if json_dir else None
-        progress.update(task, note=f"{entry.name0} {entry.name1}")
-        if matches.is_complete(entry.name0, entry.name1):
-            counts.skipped += 1
-            if json_path is not None and not json_path.exists():
-                write_json_atomic(json_path, _json_of(stored_result(features, matches, entry, images), entry))
-            progress.advance(task)
-            continue
-        try:
-            result = _match_pair(matcher, features, images, entry, counts.bad_images)
-        except Exception as exc:  # noqa: BLE001 - record, go on with the next pair
-            failures.add(entry, _reason(exc))
-            counts.failed += 1
-            progress.advance(task)
-            continue
-        matches.write(entry.name0, entry.name1, result, entry.K0, entry.K1)
-        if json_path is not None:
-            write_json_atomic(json_path, _json_of(result, entry))
-        counts.matched += 1
-        progress.advance(task)
-    progress.update(task, note="")
-
-
-def _match_pair(matcher: "Matcher", features: "FeatureStore", images: Path, entry: "PairEntry",
-                bad_images: dict[str, str]) -> "MatchResult":
-    from .. import ImpError
-
-    if entry.name0 == entry.name1:
-        raise ImpError("an image paired with itself")
-    for name in entry.names:
-        if name in bad_images:
-            raise ImpError(bad_images[name])
-    result = matcher.match_features(features.read(entry.name0), features.read(entry.name1), entry.K0, entry.K1)
-    result.paths = (str(images / entry.name0), str(images / entry.name1))
-    result.timing["total_s"] = result.timing.get("match_s", 0.0)
-    return result
-
-
-def stored_result(features: "FeatureStore", matches: "MatchStore", entry: "PairEntry", images: Path) -> "MatchResult":
-    """A MatchResult rebuilt from the two HDF5 files."""
-    from ..pipeline.result import MatchResult
-
-    f0, f1 = features.read(entry.name0), features.read(entry.name1)
-    m = matches.read(entry.name0, entry.name1)
-    return MatchResult(
-        keypoints0=f0.keypoints, keypoints1=f1.keypoints, matches=m["matches"], scores=m["scores"],
-        inliers=m["inliers"], image_size0=f0.image_size, image_size1=f1.image_size,
-        F=m["F"], E=m["E"], R=m["R"], t=m["t"], iterations=m["iterations"], flags=m["flags"],
-        timing=m["timing"], config=m["config"],
-        paths=(str(images / entry.name0), str(images / entry.name1)),
-    )
-
-
-def _json_of(result: "MatchResult", entry: "PairEntry") -> dict[str, Any]:
-    from .match import result_dict
-
-    data = result_dict(result, entry.K0, entry.K1)
-    data["T_0to1"] = None if entry.T_0to1 is None else entry.T_0to1.tolist()
-    return data
-
-
-def export_colmap(path: Path, features: "FeatureStore", matches: "MatchStore",
-                  entries: Sequence["PairEntry"]) -> tuple[int, int]:
-    """Write the COLMAP database from what the two stores hold for these pairs."""
-    from ..io.colmap import ColmapImage, ColmapPair, import_pycolmap, write_colmap_database
-
-    import_pycolmap()  # fail before reading anything when pycolmap is missing
-    done = [e for e in entries if e.name0 != e.name1 and matches.is_complete(e.name0, e.name1)]
-    intrinsics: dict[str, Any] = {}
-    for entry in done:
-        for name, K in ((entry.name0, entry.K0), (entry.name1, entry.K1)):
-            if K is not None:
-                intrinsics.setdefault(name, K)
-
-    def images() -> Iterator[ColmapImage]:
-        for name in image_names(done):
-            f = features.read(name)
-            yield ColmapImage(name, f.image_size, f.keypoints, intrinsics.get(name))
-
-    def pairs() -> Iterator[ColmapPair]:
-        for entry in done:
-            m = matches.read(entry.name0, entry.name1)
-            yield ColmapPair(entry.name0, entry.name1, m["matches"], m["inliers"], m["F"], m["E"], m["R"], m["t"])
-
-    return write_colmap_database(path, images(), pairs())
-
-
 # --- the command -----------------------------------------------------------------------------
 
 
@@ -292,11 +119,10 @@ def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, 
           quiet: bool, **kwargs: Any) -> None:
     """Match every pair of a pairs file; resumable, with a feature cache."""
     from .. import ImpError
-    from ..io.pairs import read_pairs
-    from ..io.results import FeatureStore, MatchStore
+    from ..batch import FAILURES_FILE, FEATURES_FILE, MATCHES_FILE, BatchCounts, as_entries, export_colmap, run_batch
 
     options = pop_matcher_options(kwargs)
-    entries = read_pairs(pairs_file)
+    entries = as_entries(pairs_file)
     if not entries:
         raise ImpError(f"no pairs in {pairs_file}")
     images = Path(images_dir)
@@ -308,34 +134,30 @@ def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, 
         import_pycolmap()  # before hours of matching, not after
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    json_path = Path(json_dir) if json_dir else None
-    if json_path is not None:
-        json_path.mkdir(parents=True, exist_ok=True)
+    if json_dir:
+        Path(json_dir).mkdir(parents=True, exist_ok=True)
     check_output_path(colmap, "--colmap")
 
     matcher = build_matcher(options)
-    features = FeatureStore(out / FEATURES_FILE, feature_settings(matcher, options))
-    matches = MatchStore(out / MATCHES_FILE, match_settings(matcher))
-    failures = FailureLog(out / FAILURES_FILE)
     counts = BatchCounts()
     try:
-        with _sigterm_as_interrupt(), _progress(quiet) as progress:
-            extract_all(matcher, features, images, image_names(entries), progress, counts)
-            match_all(matcher, features, matches, images, entries, json_path, failures, progress, counts)
+        with _sigterm_as_interrupt(), _progress(quiet) as bars:
+            run_batch(entries, images, out, matcher, json_dir=json_dir, progress=_RichStages(bars), counts=counts)
     except KeyboardInterrupt:
         done = counts.skipped + counts.matched
         fail(f"interrupted after {done} of {len(entries)} pairs; rerun the same command to resume",
              EXIT_INTERRUPTED)
 
-    exported = export_colmap(Path(colmap), features, matches, entries) if colmap else None
+    features, matches = out / FEATURES_FILE, out / MATCHES_FILE
+    exported = export_colmap(colmap, entries, features, matches) if colmap else None
     if not quiet:
-        _print_summary(counts, out, failures, colmap, exported)
+        _print_summary(counts, (features, matches), colmap, exported)
     if counts.failed:
-        click.echo(f"{counts.failed} of {counts.pairs} pairs failed; reasons in {failures.path}", err=True)
+        click.echo(f"{counts.failed} of {counts.pairs} pairs failed; reasons in {out / FAILURES_FILE}", err=True)
         raise SystemExit(EXIT_PARTIAL)
 
 
-def _print_summary(counts: BatchCounts, out: Path, failures: FailureLog, colmap: str | None,
+def _print_summary(counts: "BatchCounts", results: tuple[Path, Path], colmap: str | None,
                    exported: tuple[int, int] | None) -> None:
     console = stdout_console()
     console.print(
@@ -345,6 +167,6 @@ def _print_summary(counts: BatchCounts, out: Path, failures: FailureLog, colmap:
     console.print(
         f"pairs:  {counts.pairs} ({counts.matched} matched, {counts.skipped} already done, {counts.failed} failed)"
     )
-    console.print(f"results: {out / FEATURES_FILE}, {out / MATCHES_FILE}")
+    console.print(f"results: {results[0]}, {results[1]}")
     if colmap and exported is not None:
         console.print(f"colmap: {colmap} ({exported[0]} images, {exported[1]} pairs)")

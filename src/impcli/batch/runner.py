@@ -1,0 +1,314 @@
+"""Running a batch: extract the features of every image, match every pair, log what failed.
+
+Three entry points, in hloc's spirit (paths in, paths out):
+
+- `extract(images, names_or_pairs, out, matcher)` -> OUT/features.h5
+- `match(pairs, features, out, matcher)` -> OUT/matches.h5 (and OUT/failures.txt)
+- `run_batch(pairs, images, out, matcher)`: both, as `imp batch` runs them.
+
+Each image and each pair is written as soon as it is done, and what is already complete is
+skipped, so an interrupted run resumes where it stopped. A bad image or pair is written to
+failures.txt and the run goes on. Progress is reported to a `Progress` object (the CLI draws
+it with rich); the library itself prints nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union
+
+from .. import ImpError
+from ..io.pairs import PairEntry
+from ..io.results import write_json_atomic
+from .pairs import PairsLike, as_entries, image_names, pair_filename
+from .stores import FeatureStore, MatchStore
+
+if TYPE_CHECKING:
+    from ..pipeline.matcher import Matcher
+    from ..pipeline.options import MatcherOptions
+    from ..pipeline.result import MatchResult
+
+FEATURES_FILE = "features.h5"
+MATCHES_FILE = "matches.h5"
+FAILURES_FILE = "failures.txt"
+
+#: A Matcher, its options, or the keyword arguments to build one with (None: the defaults).
+MatcherLike = Union["Matcher", "MatcherOptions", Mapping[str, Any], None]
+
+
+# --- reporting ---------------------------------------------------------------------------------
+
+
+class Progress(Protocol):
+    """Receives the progress of a run: one stage after the other, item by item."""
+
+    def start(self, stage: str, total: int) -> None:
+        """A stage ("features", "matching") begins with `total` items to do."""
+
+    def update(self, note: str) -> None:
+        """The item now worked on (an image name or a pair), or "" at the end of the stage."""
+
+    def advance(self) -> None:
+        """One item is done."""
+
+
+class NoProgress:
+    """Reports nothing (the default)."""
+
+    def start(self, stage: str, total: int) -> None:
+        pass
+
+    def update(self, note: str) -> None:
+        pass
+
+    def advance(self) -> None:
+        pass
+
+
+@dataclass
+class BatchCounts:
+    """What a run did, for the closing summary; `bad_images` maps an image to its failure."""
+
+    images: int = 0
+    images_cached: int = 0
+    images_failed: int = 0
+    pairs: int = 0
+    matched: int = 0
+    skipped: int = 0
+    failed: int = 0
+    bad_images: dict[str, str] = field(default_factory=dict)
+
+
+class FailureLog:
+    """failures.txt: `name0 name1  # reason`, one line per failed pair, written as it happens.
+
+    The format is a pairs file, so the failures can be rerun once fixed. The log of an
+    earlier run is removed at the start: its pairs are retried.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.count = 0
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+    def add(self, entry: PairEntry, reason: str) -> None:
+        line = " ".join(str(reason).split())  # one line, whatever the message
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(f"{entry.name0} {entry.name1}  # {line}\n")
+        self.count += 1
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line for failures.txt: the message of a user error, the type and message of a bug."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if isinstance(exc, ImpError):
+        return text
+    # Not a user error: keep the type so that the bug can be reported.
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+# --- settings that must match to reuse earlier results ------------------------------------------
+
+
+def feature_settings(matcher: "Matcher") -> dict[str, Any]:
+    """What makes features differ: the type, the budget, the working size, the weights."""
+    o = matcher.options
+    return {"features": o.features, "max_keypoints": o.max_keypoints, "resize": o.resize,
+            "feature_weights": o.feature_weights}
+
+
+def match_settings(matcher: "Matcher") -> dict[str, Any]:
+    """The matcher's configuration, minus what does not change results (device, threads)."""
+    settings = {k: v for k, v in matcher.options.to_dict().items() if k not in ("device", "threads")}
+    settings["model"] = matcher.model.config.to_dict()
+    settings["weights"] = str(matcher.weights_path) if matcher.weights_path else None
+    return settings
+
+
+def as_matcher(matcher: MatcherLike) -> "Matcher":
+    """A Matcher from a Matcher (as it is), MatcherOptions, keyword arguments or None."""
+    from ..pipeline.matcher import Matcher
+    from ..pipeline.options import MatcherOptions
+
+    if isinstance(matcher, Matcher):
+        return matcher
+    if isinstance(matcher, MatcherOptions):
+        return Matcher(matcher)
+    return Matcher(**dict(matcher or {}))
+
+
+# --- the stages --------------------------------------------------------------------------------
+
+
+def extract_all(matcher: "Matcher", store: FeatureStore, images: Path, names: Sequence[str],
+                progress: Progress, counts: BatchCounts) -> None:
+    """Features of every image not yet in the store; failures are remembered per image."""
+    todo = [name for name in names if name not in store]
+    counts.images, counts.images_cached = len(names), len(names) - len(todo)
+    progress.start("features", len(todo))
+    for name in todo:
+        progress.update(name)
+        try:
+            store.write(name, matcher.extract(images / name))
+        except Exception as exc:  # noqa: BLE001 - one bad image must not stop the batch
+            counts.bad_images[name] = failure_reason(exc)
+            counts.images_failed += 1
+        progress.advance()
+    progress.update("")
+
+
+def match_all(matcher: "Matcher", features: FeatureStore, matches: MatchStore, images: Path,
+              entries: Sequence[PairEntry], json_dir: Path | None, failures: FailureLog,
+              progress: Progress, counts: BatchCounts) -> None:
+    """Match every pair not yet complete; write each result (and its JSON) as it comes."""
+    counts.pairs = len(entries)
+    progress.start("matching", len(entries))
+    for entry in entries:
+        json_path = json_dir / pair_filename(entry.name0, entry.name1) if json_dir else None
+        progress.update(f"{entry.name0} {entry.name1}")
+        if matches.is_complete(entry.name0, entry.name1):
+            counts.skipped += 1
+            if json_path is not None and not json_path.exists():
+                write_json_atomic(json_path, pair_json(stored_result(features, matches, entry, images), entry))
+            progress.advance()
+            continue
+        try:
+            result = _match_pair(matcher, features, images, entry, counts.bad_images)
+        except Exception as exc:  # noqa: BLE001 - record, go on with the next pair
+            failures.add(entry, failure_reason(exc))
+            counts.failed += 1
+            progress.advance()
+            continue
+        matches.write(entry.name0, entry.name1, result, entry.K0, entry.K1)
+        if json_path is not None:
+            write_json_atomic(json_path, pair_json(result, entry))
+        counts.matched += 1
+        progress.advance()
+    progress.update("")
+
+
+def _match_pair(matcher: "Matcher", features: FeatureStore, images: Path, entry: PairEntry,
+                bad_images: Mapping[str, str]) -> "MatchResult":
+    if entry.name0 == entry.name1:
+        raise ImpError("an image paired with itself")
+    for name in entry.names:
+        if name in bad_images:
+            raise ImpError(bad_images[name])
+    result = matcher.match_features(features.read(entry.name0), features.read(entry.name1), entry.K0, entry.K1)
+    result.paths = (str(images / entry.name0), str(images / entry.name1))
+    result.timing["total_s"] = result.timing.get("match_s", 0.0)
+    return result
+
+
+def stored_result(features: FeatureStore, matches: MatchStore, entry: PairEntry, images: Path) -> "MatchResult":
+    """A MatchResult rebuilt from the two HDF5 files."""
+    from ..pipeline.result import MatchResult
+
+    f0, f1 = features.read(entry.name0), features.read(entry.name1)
+    m = matches.read(entry.name0, entry.name1)
+    return MatchResult(
+        keypoints0=f0.keypoints, keypoints1=f1.keypoints, matches=m["matches"], scores=m["scores"],
+        inliers=m["inliers"], image_size0=f0.image_size, image_size1=f1.image_size,
+        F=m["F"], E=m["E"], R=m["R"], t=m["t"], iterations=m["iterations"], flags=m["flags"],
+        timing=m["timing"], config=m["config"],
+        paths=(str(images / entry.name0), str(images / entry.name1)),
+    )
+
+
+def pair_json(result: "MatchResult", entry: PairEntry) -> dict[str, Any]:
+    """The JSON of one pair: the result, the intrinsics and the pose given."""
+    data = result.to_dict()
+    data.update({key: None if value is None else value.tolist()
+                 for key, value in (("K0", entry.K0), ("K1", entry.K1), ("T_0to1", entry.T_0to1))})
+    return data
+
+
+# --- the API -----------------------------------------------------------------------------------
+
+
+def _folder(out: str | os.PathLike[str]) -> Path:
+    path = Path(out)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _image_folder(images: str | os.PathLike[str]) -> Path:
+    path = Path(images)
+    if not path.is_dir():
+        raise ImpError(f"image folder not found: {images}")
+    return path
+
+
+def _names(names_or_pairs: PairsLike | Sequence[str]) -> list[str]:
+    if not isinstance(names_or_pairs, (str, os.PathLike)):
+        listed = list(names_or_pairs)
+        if all(isinstance(name, str) for name in listed):
+            return list(dict.fromkeys(listed))
+        names_or_pairs = listed
+    return image_names(as_entries(names_or_pairs))
+
+
+def extract(images: str | os.PathLike[str], names_or_pairs: PairsLike | Sequence[str],
+            out: str | os.PathLike[str], matcher: MatcherLike = None, *, progress: Progress | None = None,
+            counts: BatchCounts | None = None) -> Path:
+    """Extract the features of images (names, or the images of pairs) into OUT/features.h5.
+
+    `matcher` is a Matcher, MatcherOptions or keyword arguments for one. Images already in
+    the file are skipped; images that fail are listed in `counts.bad_images` (pass the same
+    `counts` to `match` and their pairs fail with that reason). Returns the path of features.h5.
+    """
+    matcher = as_matcher(matcher)
+    image_folder, folder = _image_folder(images), _folder(out)
+    counts = counts if counts is not None else BatchCounts()
+    store = FeatureStore(folder / FEATURES_FILE, feature_settings(matcher))
+    extract_all(matcher, store, image_folder, _names(names_or_pairs), progress or NoProgress(), counts)
+    return store.path
+
+
+def match(pairs: PairsLike, features: str | os.PathLike[str], out: str | os.PathLike[str],
+          matcher: MatcherLike = None, *, images: str | os.PathLike[str] = ".",
+          json_dir: str | os.PathLike[str] | None = None, progress: Progress | None = None,
+          counts: BatchCounts | None = None) -> Path:
+    """Match pairs with the features in `features` (a features.h5) into OUT/matches.h5.
+
+    Failed pairs go to OUT/failures.txt (see `counts.failed`); pairs already in the file are
+    skipped. `images` is the image folder the names are relative to (recorded in the
+    results); `json_dir` also writes one JSON per pair. Returns the path of matches.h5.
+    """
+    matcher = as_matcher(matcher)
+    feature_store = FeatureStore.open(features)
+    if feature_store.settings.get("features") != matcher.options.features:
+        raise ImpError(f"{features} holds {feature_store.settings.get('features')} features, "
+                       f"the matcher is for {matcher.options.features}")
+    entries, folder = as_entries(pairs), _folder(out)
+    counts = counts if counts is not None else BatchCounts()
+    store = MatchStore(folder / MATCHES_FILE, match_settings(matcher))
+    failures = FailureLog(folder / FAILURES_FILE)
+    match_all(matcher, feature_store, store, Path(images), entries, _folder(json_dir) if json_dir else None,
+              failures, progress or NoProgress(), counts)
+    return store.path
+
+
+def run_batch(pairs: PairsLike, images: str | os.PathLike[str], out: str | os.PathLike[str],
+              matcher: MatcherLike = None, *, json_dir: str | os.PathLike[str] | None = None,
+              progress: Progress | None = None, counts: BatchCounts | None = None) -> BatchCounts:
+    """Extract and match, as `imp batch` does: both stores are checked before any work.
+
+    Returns the counts (pass your own `counts` to read them after an interrupt).
+    """
+    matcher = as_matcher(matcher)
+    entries = as_entries(pairs)
+    image_folder, folder = _image_folder(images), _folder(out)
+    json_folder = _folder(json_dir) if json_dir else None
+    counts = counts if counts is not None else BatchCounts()
+    progress = progress or NoProgress()
+    features = FeatureStore(folder / FEATURES_FILE, feature_settings(matcher))
+    matches = MatchStore(folder / MATCHES_FILE, match_settings(matcher))
+    failures = FailureLog(folder / FAILURES_FILE)
+    extract_all(matcher, features, image_folder, image_names(entries), progress, counts)
+    match_all(matcher, features, matches, image_folder, entries, json_folder, failures, progress, counts)
+    return counts
