@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 _REGISTRY: dict[str, tuple[str, str]] = {
     "rootsift": ("rootsift", "RootSIFT"),
     "superpoint": ("superpoint", "SuperPoint"),
+    "aliked": ("aliked", "ALIKED"),
 }
 
 #: The names `get_extractor` accepts.
