@@ -21,7 +21,6 @@ from impcli.robust import (
     estimate_essential,
     estimate_fundamental,
     estimate_homography,
-    estimate_two_view,
     scaled_threshold,
 )
 from impcli.robust import opencv as backend
@@ -120,30 +119,6 @@ def test_homography_on_a_plane_with_outliers():
     assert np.mean(geo.inliers == truth) >= 0.95
 
 
-def test_two_view_with_and_without_intrinsics():
-    x0, x1, _ = noisy_scene(seed=2)
-    uncalibrated = estimate_two_view(x0, x1)
-    assert uncalibrated.F is not None and uncalibrated.E is None and uncalibrated.R is None
-    calibrated = estimate_two_view(x0, x1, K0, K1)
-    assert calibrated.flag is None and calibrated.has_pose and calibrated.E is not None
-    # One model: F and the mask come from the essential estimate.
-    np.testing.assert_allclose(calibrated.F, normalize_F(fundamental_from_essential(calibrated.E, K0, K1)))
-    with pytest.raises(ValueError):
-        estimate_two_view(x0, x1, K0, None)
-
-
-def test_two_view_falls_back_to_F_when_E_fails(monkeypatch):
-    x0, x1, _ = noisy_scene(seed=3)
-
-    def broken(*args, **kwargs):
-        raise cv2.error("simulated")
-
-    monkeypatch.setattr(backend.cv2, "findEssentialMat", broken)
-    geo = estimate_two_view(x0, x1, K0, K1)
-    assert geo.F is not None and geo.E is None and not geo.has_pose
-    assert geo.flag == f"essential_{ESTIMATOR_FAILED}"
-
-
 def test_scaled_threshold():
     assert scaled_threshold(640, 480) == pytest.approx(1.0)
     assert scaled_threshold(1200, 1600, px_at_640=0.5) == pytest.approx(1.25)
@@ -169,9 +144,6 @@ def test_too_few_matches(n):
         _check_failure(estimate_essential(x0[:n], x1[:n], K0, K1), n, TOO_FEW_MATCHES)
     if n < 4:
         _check_failure(estimate_homography(x0[:n], x1[:n]), n, TOO_FEW_MATCHES)
-    # Five matches are a minimal sample for E, so the calibrated path needs fewer than F.
-    assert (estimate_two_view(x0[:n], x1[:n], K0, K1).F is None) == (n < 5)
-    assert estimate_two_view(x0[:n], x1[:n]).F is None
 
 
 def test_empty_input_of_any_shape():
@@ -200,7 +172,6 @@ def test_non_finite_coordinates_are_flagged(bad):
     _check_failure(estimate_fundamental(x0, x1), 300, INVALID_INPUT)
     _check_failure(estimate_essential(x0, x1, K0, K1), 300, INVALID_INPUT)
     _check_failure(estimate_homography(x0, x1), 300, INVALID_INPUT)
-    _check_failure(estimate_two_view(x1, x0, K0, K1), 300, INVALID_INPUT)
 
 
 def test_mismatched_lengths_are_a_programming_error():

@@ -39,7 +39,9 @@ Intrinsics (--K0/--K1) are 'fx,fy,cx,cy', nine numbers, or a text file with a 3x
 matrix, in pixels of the original images. Without them only F is estimated and
 E, R, t are null. Every coordinate in the output is in original image pixels.
 An image too small or too plain for keypoints gives zero matches, flagged
-(e.g. few_keypoints), and exit status 0.
+(e.g. few_keypoints), and exit status 0. Degenerate geometry (the same image
+twice, a pure rotation, a rank-1 F) is flagged degenerate:<case> with the reason,
+and F (and the pose where undetermined) is null.
 """
 
 
@@ -115,6 +117,7 @@ def summary_rows(result: "MatchResult") -> list[tuple[str, str]]:
     rows.append(("time", f"{timing.get('total_s', 0.0):.2f} s (extract {timing.get('extract_s', 0.0):.2f} s, "
                          f"match {timing.get('match_s', 0.0):.2f} s)"))
     rows.append(("flags", ", ".join(result.flags) if result.flags else "none"))
+    rows += [("why", f"{flag}: {reason}") for flag, reason in result.reasons.items()]
     return rows
 
 

@@ -1,18 +1,22 @@
 """Two-view geometry between blocks and at the end: F always, E / R / t with intrinsics.
 
-Without intrinsics a pinhole prior gives R and t for the early-stop test only; those are
-never reported as the user's pose.
+The one entry point of the pipeline (and of the evaluation's baselines) to the robust
+estimators. With intrinsics, E comes first and F falls back to a direct estimate when E
+fails, so a calibrated pair still gets its F. Without intrinsics a pinhole prior gives R and
+t for the early-stop test only; those are never reported as the user's pose. The final
+estimate is then checked for degenerate configurations (``robust.degeneracy``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from ..geometry.pose import default_intrinsics
 from ..robust import TwoViewGeometry, estimate_essential, estimate_fundamental
+from ..robust.degeneracy import Degeneracy, diagnose
 
 
 @dataclass
@@ -58,13 +62,45 @@ def estimate_pose(
     K1: np.ndarray | None,
     threshold_px: float,
     confidence: float,
+    fall_back_to_F: bool = True,
 ) -> PoseEstimate:
-    """F by MAGSAC++ (and E, R, t when K0 and K1 are known); never raises on degenerate input."""
-    if K0 is not None and K1 is not None:
+    """F by MAGSAC++ (and E, R, t when K0 and K1 are known); never raises on degenerate input.
+
+    With intrinsics, a successful E gives everything (F derived from E, E's inliers), so F,
+    E, R, t and the mask describe one model. When E fails and `fall_back_to_F`, F is
+    estimated directly (E, R, t None; flag "essential_<reason>" says why E failed). The loop
+    between blocks passes False: its estimates test convergence and gate pooling, which a
+    pose-less F cannot do for the convergence test, and which the shipped figures were
+    measured without.
+    """
+    if (K0 is None) != (K1 is None):
+        raise ValueError("give both K0 and K1, or neither")
+    if K0 is not None:
         geometry = estimate_essential(x0, x1, K0, K1, threshold_px=threshold_px, confidence=confidence)
-        return PoseEstimate(geometry, geometry.R, geometry.t, from_prior=False)
+        if geometry.F is not None or not fall_back_to_F:
+            return PoseEstimate(geometry, geometry.R, geometry.t, from_prior=False)
+        fallback = estimate_fundamental(x0, x1, threshold_px=threshold_px, confidence=confidence)
+        if fallback.F is not None:
+            fallback.flag = f"essential_{geometry.flag}"
+        return PoseEstimate(fallback, None, None, from_prior=False)
     geometry = estimate_fundamental(x0, x1, threshold_px=threshold_px, confidence=confidence)
     if geometry.F is None:
         return PoseEstimate(geometry, None, None, from_prior=True)
     R, t = _pose_from_prior(geometry, x0, x1, size0, size1)
     return PoseEstimate(geometry, R, t, from_prior=True)
+
+
+def without_degeneracy(geometry: TwoViewGeometry, x0: np.ndarray, x1: np.ndarray, threshold_px: float,
+                       K0: np.ndarray | None, K1: np.ndarray | None) -> tuple[TwoViewGeometry, Degeneracy | None]:
+    """The geometry less what a degenerate configuration leaves undetermined, and why.
+
+    Which fields go per case is documented in ``robust.degeneracy``. The inlier mask stays:
+    the matches do agree with the fitted model, which just does not determine F or the pose.
+    """
+    degeneracy = diagnose(x0, x1, geometry, threshold_px, K0, K1)
+    if degeneracy is None or not degeneracy.drops:
+        return geometry, degeneracy
+    changes: dict = {name: None for name in degeneracy.drops}
+    if degeneracy.R is not None:
+        changes["R"] = degeneracy.R
+    return replace(geometry, **changes), degeneracy

@@ -118,7 +118,7 @@ class _Images:
         """Robust pose of current-index pairs, in original pixels."""
         idx0, idx1 = keep0.cpu().numpy()[pairs[:, 0]], keep1.cpu().numpy()[pairs[:, 1]]
         return estimate_pose(self.feats0.keypoints[idx0], self.feats1.keypoints[idx1], self.feats0.image_size,
-                             self.feats1.image_size, self.K0, self.K1, ransac_px, confidence)
+                             self.feats1.image_size, self.K0, self.K1, ransac_px, confidence, fall_back_to_F=False)
 
 
 @torch.no_grad()

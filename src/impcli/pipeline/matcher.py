@@ -17,7 +17,7 @@ from ..features.base import Features
 from ..io.images import load_image
 from ..models.imp import IMP, load_model
 from ..weights import resolve_weights
-from .geometry import estimate_pose, ransac_threshold_px
+from .geometry import estimate_pose, ransac_threshold_px, without_degeneracy
 from .iterative import run_loop
 from .options import MatcherOptions
 from .result import MatchResult
@@ -127,13 +127,20 @@ class Matcher:
         # The final geometry comes from the final matches.
         x0 = feats0.keypoints[matches[:, 0]] if len(matches) else np.zeros((0, 2), np.float32)
         x1 = feats1.keypoints[matches[:, 1]] if len(matches) else np.zeros((0, 2), np.float32)
-        final = estimate_pose(x0, x1, feats0.image_size, feats1.image_size, K0, K1,
-                              ransac_threshold_px(feats0.image_size, feats1.image_size, self.options.ransac_threshold),
+        threshold = ransac_threshold_px(feats0.image_size, feats1.image_size, self.options.ransac_threshold)
+        final = estimate_pose(x0, x1, feats0.image_size, feats1.image_size, K0, K1, threshold,
                               self.options.ransac_confidence)
-        g = final.geometry
-        if g.F is None:
+        # A model can fit and determine nothing (the same image twice, a pure rotation): say so.
+        g, degeneracy = without_degeneracy(final.geometry, x0, x1, threshold, K0, K1)
+        reasons: dict[str, str] = {}
+        if degeneracy is not None:
+            flags.append(f"degenerate:{degeneracy.flag}")
+            reasons[flags[-1]] = degeneracy.reason
+        elif g.F is None:
             flags.append("no_geometry" if not g.flag else f"no_geometry:{g.flag}")
-        inliers = g.inliers if g.F is not None else np.zeros(len(matches), bool)
+        elif g.flag:
+            flags.append(g.flag)  # "essential_<reason>": E failed, F is the direct estimate
+        inliers = g.inliers  # all False when no model fitted
         return MatchResult(
             keypoints0=feats0.keypoints,
             keypoints1=feats1.keypoints,
@@ -148,6 +155,7 @@ class Matcher:
             t=g.t if K0 is not None else None,
             iterations=iterations,
             flags=sorted(set(flags), key=flags.index),
+            reasons=reasons,
             timing={"match_s": time.perf_counter() - start},
             config={**self.options.to_dict(), "model": self.model.config.to_dict(),
                     "weights": str(self.weights_path) if self.weights_path else None},

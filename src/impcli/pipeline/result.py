@@ -20,7 +20,8 @@ class MatchResult:
     inliers: (M,) bool from the final robust estimate (all False when there is none).
     F, E, R, t: numpy arrays, or None where unknown (E, R, t need intrinsics).
     iterations: the per-block trace (dicts). flags: warnings a user should see
-    (e.g. "no_pose", "few_keypoints"). timing: seconds per stage.
+    (e.g. "no_pose", "few_keypoints", "degenerate:zero_baseline"); reasons: a sentence for
+    the flags that need one (flag -> text). timing: seconds per stage.
     """
 
     keypoints0: np.ndarray
@@ -36,6 +37,7 @@ class MatchResult:
     t: np.ndarray | None = None
     iterations: list[dict] = field(default_factory=list)
     flags: list[str] = field(default_factory=list)
+    reasons: dict[str, str] = field(default_factory=dict)
     timing: dict[str, float] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
     paths: tuple[str | None, str | None] = (None, None)
@@ -75,6 +77,7 @@ class MatchResult:
             "t": _list(self.t),
             "iterations": self.iterations,
             "flags": list(self.flags),
+            "reasons": dict(self.reasons),
             "timing": dict(self.timing),
             "config": dict(self.config),
         }
@@ -106,6 +109,7 @@ class MatchResult:
             t=opt(d.get("t")),
             iterations=list(d.get("iterations", [])),
             flags=list(d.get("flags", [])),
+            reasons=dict(d.get("reasons", {})),
             timing=dict(d.get("timing", {})),
             config=dict(d.get("config", {})),
             paths=(im0.get("path"), im1.get("path")),

@@ -1,4 +1,7 @@
-"""Robust two-view estimators (one module per backend; OpenCV is the default)."""
+"""Robust two-view estimators (one module per backend; OpenCV is the default).
+
+The pipeline reaches them through one entry point, ``pipeline.geometry.estimate_pose``.
+"""
 
 from .opencv import (
     DEGENERATE,
@@ -10,7 +13,6 @@ from .opencv import (
     estimate_essential,
     estimate_fundamental,
     estimate_homography,
-    estimate_two_view,
     scaled_threshold,
 )
 
@@ -24,6 +26,5 @@ __all__ = [
     "estimate_essential",
     "estimate_fundamental",
     "estimate_homography",
-    "estimate_two_view",
     "scaled_threshold",
 ]

@@ -259,32 +259,3 @@ def estimate_homography(
     if np.count_nonzero(inliers) < MIN_MATCHES_H:
         return _failure(num, TOO_FEW_INLIERS)
     return TwoViewGeometry(inliers=inliers, H=H / H[2, 2])
-
-
-def estimate_two_view(
-    x0: np.ndarray,
-    x1: np.ndarray,
-    K0: np.ndarray | None = None,
-    K1: np.ndarray | None = None,
-    threshold_px: float = 1.0,
-    confidence: float = 0.9999,
-    max_iters: int = 10000,
-) -> TwoViewGeometry:
-    """The geometry of a matched pair: F always; E, R, t as well when both intrinsics are given.
-
-    With intrinsics, a successful essential estimate gives everything (F derived from E, the
-    inliers of E), so F, E, R, t and the mask describe one model; the direct F estimate is
-    the fallback when E fails (E, R, t None, flag "essential_<reason>").
-    Without intrinsics: ``estimate_fundamental``.
-    """
-    if (K0 is None) != (K1 is None):
-        raise ValueError("give both K0 and K1, or neither")
-    if K0 is not None:
-        calibrated = estimate_essential(x0, x1, K0, K1, threshold_px, confidence, max_iters)
-        if calibrated.flag is None:
-            return calibrated
-        uncalibrated = estimate_fundamental(x0, x1, threshold_px, confidence, max_iters)
-        if uncalibrated.F is not None:
-            uncalibrated.flag = f"essential_{calibrated.flag}"
-        return uncalibrated
-    return estimate_fundamental(x0, x1, threshold_px, confidence, max_iters)

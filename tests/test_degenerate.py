@@ -1,0 +1,162 @@
+"""One geometry entry point (E falls back to F) and degenerate configurations flagged (issue 19.5, 20.3)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from conftest import FAST_OPTIONS
+from impcli.cli.main import cli
+from impcli.geometry.epipolar import fundamental_from_essential, normalize_F
+from impcli.pipeline.geometry import estimate_pose, without_degeneracy
+from impcli.robust import ESTIMATOR_FAILED
+from impcli.robust import opencv as backend
+from impcli.robust.degeneracy import HOMOGRAPHY, PLANAR, PURE_ROTATION, RANK_ONE_F, ZERO_BASELINE
+
+K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+SIZE = (640, 480)
+THRESHOLD = 1.0
+
+
+def rotation(axis, degrees: float) -> np.ndarray:
+    axis = np.asarray(axis, float)
+    return cv2.Rodrigues(axis / np.linalg.norm(axis) * math.radians(degrees))[0]
+
+
+def project(X: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    x = (X @ R.T + t) @ K.T
+    return x[:, :2] / x[:, 2:]
+
+
+def scene(R: np.ndarray, t, planar: bool = False, n: int = 300, noise: float = 0.2, seed: int = 0):
+    """Matched pixels of random points (depth 4..10, or all on one tilted plane) seen from two cameras."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform([-1.0, -0.75], [1.0, 0.75], (n, 2))
+    depth = 6.0 + 0.8 * xy[:, 0] if planar else rng.uniform(4.0, 10.0, n)
+    X = np.c_[xy * depth[:, None], depth]
+    x0 = project(X, np.eye(3), np.zeros(3)) + rng.normal(0, noise, (n, 2))
+    x1 = project(X, R, np.asarray(t, float)) + rng.normal(0, noise, (n, 2))
+    return x0, x1
+
+
+def final(x0, x1, calibrated: bool):
+    Ks = (K, K) if calibrated else (None, None)
+    pose = estimate_pose(x0, x1, SIZE, SIZE, *Ks, THRESHOLD, 0.9999)
+    return without_degeneracy(pose.geometry, x0, x1, THRESHOLD, *Ks)
+
+
+# --- the one entry point ------------------------------------------------------------------------
+
+
+def test_estimate_pose_with_and_without_intrinsics():
+    x0, x1 = scene(rotation([0.3, 1, 0.1], 10), [-1.0, 0.1, 0.2])
+    uncalibrated = estimate_pose(x0, x1, SIZE, SIZE, None, None, THRESHOLD, 0.9999)
+    assert uncalibrated.from_prior and uncalibrated.geometry.E is None and uncalibrated.R is not None
+    calibrated = estimate_pose(x0, x1, SIZE, SIZE, K, K, THRESHOLD, 0.9999).geometry
+    assert calibrated.flag is None and calibrated.has_pose
+    # One model: F and the mask come from the essential estimate.
+    np.testing.assert_allclose(calibrated.F, normalize_F(fundamental_from_essential(calibrated.E, K, K)))
+    with pytest.raises(ValueError):
+        estimate_pose(x0, x1, SIZE, SIZE, K, None, THRESHOLD, 0.9999)
+
+
+def test_a_calibrated_pair_whose_E_fails_still_gets_F(monkeypatch):
+    x0, x1 = scene(rotation([0.3, 1, 0.1], 10), [-1.0, 0.1, 0.2], seed=3)
+
+    def broken(*args, **kwargs):
+        raise cv2.error("simulated")
+
+    monkeypatch.setattr(backend.cv2, "findEssentialMat", broken)
+    pose = estimate_pose(x0, x1, SIZE, SIZE, K, K, THRESHOLD, 0.9999)
+    assert pose.geometry.F is not None and pose.geometry.E is None and pose.R is None
+    assert pose.geometry.flag == f"essential_{ESTIMATOR_FAILED}"
+    # The loop between blocks keeps to E (its estimates must carry a pose).
+    assert estimate_pose(x0, x1, SIZE, SIZE, K, K, THRESHOLD, 0.9999, fall_back_to_F=False).geometry.F is None
+
+
+# --- degenerate configurations, synthetic -------------------------------------------------------
+
+
+def test_a_real_baseline_is_not_degenerate():
+    x0, x1 = scene(rotation([0.3, 1, 0.1], 10), [-1.0, 0.1, 0.2])
+    for calibrated in (False, True):
+        geometry, degeneracy = final(x0, x1, calibrated)
+        assert degeneracy is None and geometry.F is not None
+
+
+def test_zero_displacement_drops_F_and_the_pose():
+    x0, _ = scene(np.eye(3), [1.0, 0, 0])
+    x1 = x0 + np.random.default_rng(1).normal(0, 0.1, x0.shape)
+    for calibrated in (False, True):
+        geometry, degeneracy = final(x0, x1, calibrated)
+        assert degeneracy is not None and degeneracy.flag == ZERO_BASELINE, calibrated
+        assert geometry.F is None and geometry.E is None and geometry.t is None
+        assert geometry.num_inliers > 250  # the matches still agree: the mask stays
+
+
+def test_pure_rotation_keeps_R_and_drops_t_with_intrinsics_and_F_without():
+    R = rotation([0.2, 1.0, 0.0], 12)
+    x0, x1 = scene(R, [0.0, 0.0, 0.0], seed=2)
+    geometry, degeneracy = final(x0, x1, calibrated=True)
+    assert degeneracy is not None and degeneracy.flag == PURE_ROTATION, degeneracy
+    assert geometry.t is None and geometry.E is None and geometry.F is None
+    assert geometry.R is not None and np.degrees(np.arccos((np.trace(geometry.R.T @ R) - 1) / 2)) < 0.5
+    geometry, degeneracy = final(x0, x1, calibrated=False)
+    # Pixels alone cannot tell a rotation from a plane: flagged; F goes only when it is rank 1.
+    assert degeneracy is not None and degeneracy.flag in (HOMOGRAPHY, RANK_ONE_F)
+    assert (geometry.F is None) == (degeneracy.flag == RANK_ONE_F)
+
+
+def test_a_planar_scene_with_intrinsics_is_flagged_but_kept():
+    x0, x1 = scene(rotation([0, 1, 0], 8), [-1.0, 0.0, 0.1], planar=True, seed=4)
+    geometry, degeneracy = final(x0, x1, calibrated=True)
+    assert degeneracy is not None and degeneracy.flag == PLANAR and degeneracy.drops == ()
+    assert geometry.R is not None and geometry.t is not None and geometry.F is not None
+    geometry, degeneracy = final(x0, x1, calibrated=False)
+    assert degeneracy is not None and degeneracy.flag == HOMOGRAPHY and geometry.F is not None
+
+
+# --- the command, on the example image ----------------------------------------------------------
+
+
+def match_json(a, b, tmp_path, *extra):
+    out = tmp_path / "r.json"
+    result = CliRunner().invoke(cli, ["match", str(a), str(b), "--out", str(out), *FAST_OPTIONS, *extra],
+                                catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return result.output, json.loads(out.read_text())
+
+
+@pytest.mark.parametrize("focal", [None, "500"])
+def test_imp_match_of_an_image_with_its_copy_says_zero_baseline(herzjesu, tmp_path, focal):
+    copy = tmp_path / "copy.jpg"
+    shutil.copy(herzjesu[0], copy)
+    summary, data = match_json(herzjesu[0], copy, tmp_path, *(["--focal", focal] if focal else []))
+    flag = f"degenerate:{ZERO_BASELINE}"
+    assert flag in data["flags"] and "no_geometry:too_few_inliers" not in data["flags"]
+    assert data["F"] is None and data["t"] is None
+    assert "barely move" in data["reasons"][flag]
+    assert flag in summary and "barely move" in summary
+
+
+def test_imp_match_against_the_180_degree_rotation_is_flagged(herzjesu, tmp_path):
+    rotated = tmp_path / "rotated.png"
+    Image.open(herzjesu[0]).rotate(180).save(rotated)
+    _, data = match_json(herzjesu[0], rotated, tmp_path)
+    assert f"degenerate:{RANK_ONE_F}" in data["flags"] and data["F"] is None
+    assert "rank 1" in data["reasons"][f"degenerate:{RANK_ONE_F}"]
+    _, data = match_json(herzjesu[0], rotated, tmp_path, "--focal", "500")
+    assert f"degenerate:{PURE_ROTATION}" in data["flags"] and data["t"] is None and data["R"] is not None
+    assert abs(np.degrees(np.arccos((np.trace(np.array(data["R"])) - 1) / 2)) - 180) < 2
+
+
+def test_a_real_pair_has_no_degeneracy_flag(herzjesu, tmp_path):
+    _, data = match_json(*herzjesu, tmp_path, "--focal", "575")
+    assert not [f for f in data["flags"] if f.startswith("degenerate")] and data["F"] is not None
