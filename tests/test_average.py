@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import pytest
 import torch
+from click.testing import CliRunner
 
 from impcli import ImpError
+from impcli.cli.main import cli
 from impcli.models.imp import IMP, IMPConfig, load_model, save_model, weights_meta
-from impcli.training.average import average_models, main
+from impcli.training.average import average_models
+
+
+def average(argv: list[str]):
+    """`imp average ARGV`: the result, with .exit_code and .stderr."""
+    return CliRunner().invoke(cli, ["average", *argv], catch_exceptions=False)
 
 
 def _run(path, config: IMPConfig, seed: int, init: str = "start.pt") -> IMP:
@@ -35,17 +42,17 @@ def test_average_command_writes_a_loadable_file(tmp_path) -> None:
     config = IMPConfig(num_blocks=1)
     a = _run(tmp_path / "a.pt", config, seed=0)
     _run(tmp_path / "b.pt", config, seed=1)
-    assert main([str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "soup.pt")]) == 0
+    assert average([str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "soup.pt")]).exit_code == 0
     soup = load_model(tmp_path / "soup.pt")
     assert soup.config == a.config
     assert len(weights_meta(tmp_path / "soup.pt")["ingredients"]) == 2
     # The same file twice averages to itself.
-    assert main([str(tmp_path / "a.pt"), str(tmp_path / "a.pt"), "--out", str(tmp_path / "same.pt")]) == 0
+    assert average([str(tmp_path / "a.pt"), str(tmp_path / "a.pt"), "--out", str(tmp_path / "same.pt")]).exit_code == 0
     same = load_model(tmp_path / "same.pt").state_dict()
     assert all(torch.allclose(v, a.state_dict()[k]) for k, v in same.items())
 
 
-def test_average_refuses_runs_of_different_networks_or_starts(tmp_path, capsys) -> None:
+def test_average_refuses_runs_of_different_networks_or_starts(tmp_path) -> None:
     _run(tmp_path / "a.pt", IMPConfig(num_blocks=1), seed=0)
     _run(tmp_path / "b.pt", IMPConfig(num_blocks=2), seed=1)
     _run(tmp_path / "c.pt", IMPConfig(num_blocks=1), seed=2, init="other.pt")
@@ -59,9 +66,9 @@ def test_average_refuses_runs_of_different_networks_or_starts(tmp_path, capsys) 
         average_models([tmp_path / "a.pt"])
 
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    code = main([str(tmp_path / "a.pt"), str(tmp_path / "bad.pt"), "--out", str(tmp_path / "x.pt")])
-    err = capsys.readouterr().err
-    assert code == 2 and err.startswith("error: ") and "Traceback" not in err
+    result = average([str(tmp_path / "a.pt"), str(tmp_path / "bad.pt"), "--out", str(tmp_path / "x.pt")])
+    err = result.stderr
+    assert result.exit_code == 1 and err.startswith("Error: ") and err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "x.pt").exists()
 
 

@@ -8,12 +8,16 @@ import math
 import numpy as np
 import pytest
 
+from click.testing import CliRunner
+
 from impcli import ImpError
-from impcli.evaluation.paired import (
-    main,
-    paired_auc_difference,
-    paired_mean_auc_difference,
-)
+from impcli.cli.main import cli
+from impcli.evaluation.paired import paired_auc_difference, paired_mean_auc_difference
+
+
+def compare(argv: list[str]):
+    """`imp compare ARGV`: the result, with .exit_code, .stdout and .stderr."""
+    return CliRunner().invoke(cli, ["compare", *argv], catch_exceptions=False)
 
 
 def test_the_gap_on_the_given_pairs_is_computed_by_hand() -> None:
@@ -55,31 +59,37 @@ def test_bad_arguments_raise_impcli_errors() -> None:
         paired_auc_difference([1.0], [2.0], [10], level=95)
 
 
-def _eval_report(errors: dict[str, list]) -> dict:
-    """The shape `imp eval --json` writes, one set of pairs p0, p1, ...; null is a failure."""
+def _eval_report(errors: dict[str, list], name: str = "wide", path: str | None = None) -> dict:
+    """The shape `imp eval --json` (and `imp validate --json`) writes, one set of pairs p0, p1, ...;
+    null is a failure."""
     pairs = [{"name0": f"p{i}", "name1": f"q{i}", "method": m, "error": e, "failed": e is None}
              for m, errs in errors.items() for i, e in enumerate(errs)]
-    return {"sets": [{"name": "wide", "kind": "pose", "thresholds": [5.0, 10.0, 20.0], "methods": [], "pairs": pairs}]}
+    one_set = {"name": name, "kind": "pose", "thresholds": [5.0, 10.0, 20.0], "methods": [], "pairs": pairs}
+    if path is not None:
+        one_set["path"] = path
+    return {"sets": [one_set]}
 
 
-def test_the_command_compares_two_methods_of_one_report(tmp_path, capsys) -> None:
+def test_the_command_compares_two_methods_of_one_report(tmp_path) -> None:
     path = tmp_path / "eval.json"
     path.write_text(json.dumps(_eval_report({"imp": [1.0, 3.0], "nnrt": [None, 3.0]})))
-    assert main([str(path), "--set", "wide", "--methods", "imp,nnrt", "--resamples", "100"]) == 0
-    out = capsys.readouterr().out
+    result = compare([str(path), "--set", "wide", "--methods", "imp,nnrt", "--resamples", "100"])
+    assert result.exit_code == 0
+    out = result.stdout
     assert "wide, 2 pairs: a = imp, b = nnrt" in out
     assert "AUC@5: a - b = +40.0" in out  # the hand-computed case above
 
 
-def test_the_command_compares_one_method_across_two_reports(tmp_path, capsys) -> None:
+def test_the_command_compares_one_method_across_two_reports(tmp_path) -> None:
     old, new = tmp_path / "old.json", tmp_path / "new.json"
     old.write_text(json.dumps(_eval_report({"imp": [4.0, 2.0, None]})))
     new.write_text(json.dumps(_eval_report({"imp": [4.0, 2.0, None]})))
-    assert main([str(old), str(new), "--set", "wide", "--methods", "imp"]) == 0
-    assert "AUC@10: a - b = +0.0  [+0.0, +0.0]" in capsys.readouterr().out
+    result = compare([str(old), str(new), "--set", "wide", "--methods", "imp"])
+    assert result.exit_code == 0
+    assert "AUC@10: a - b = +0.0  [+0.0, +0.0]" in result.stdout
 
 
-def test_the_command_reports_bad_input_in_one_line(tmp_path, capsys) -> None:
+def test_the_command_reports_bad_input_in_one_line(tmp_path) -> None:
     good = tmp_path / "eval.json"
     good.write_text(json.dumps(_eval_report({"imp": [1.0, 2.0], "nnrt": [2.0, 3.0]})))
     short = tmp_path / "short.json"
@@ -89,24 +99,29 @@ def test_the_command_reports_bad_input_in_one_line(tmp_path, capsys) -> None:
     listed = tmp_path / "list.json"
     listed.write_text("[1, 2]")
     val_a, val_b = tmp_path / "val_a.json", tmp_path / "val_b.json"
-    val_a.write_text(json.dumps({"val_dir": "/cache/val_wide", "pair_errors": [[5000000, 1.0]]}))
-    val_b.write_text(json.dumps({"val_dir": "/cache/val_shift", "pair_errors": [[5000000, 2.0]]}))
+    val_a.write_text(json.dumps(_eval_report({"imp": [1.0]}, name="val", path="/cache/wide/val")))
+    val_b.write_text(json.dumps(_eval_report({"imp": [2.0]}, name="val", path="/cache/shift/val")))
+    two_sets = tmp_path / "two_sets.json"
+    report = _eval_report({"imp": [1.0, 2.0], "nnrt": [2.0, 3.0]})
+    report["sets"].append(dict(report["sets"][0], name="dark"))
+    two_sets.write_text(json.dumps(report))
     cases = [
         ([str(tmp_path / "missing.json"), "--set", "wide", "--methods", "imp,nnrt"], "report not found"),
         ([str(broken), "--set", "wide", "--methods", "imp,nnrt"], "cannot read the report"),
         ([str(good), "--set", "dark", "--methods", "imp,nnrt"], "no set 'dark'"),
         ([str(good), "--set", "wide", "--methods", "imp,mnn"], "no method 'mnn'"),
         ([str(good), "--set", "wide"], "needs --methods A,B"),
-        ([str(good), "--methods", "imp,nnrt"], "need --set"),
+        ([str(two_sets), "--methods", "imp,nnrt"], "give --set"),
+        ([str(good), str(good), "--set", "wide"], "2 methods on wide; give --methods"),
         ([str(good), str(short), "--set", "wide", "--methods", "imp"], "same pairs (1 only in the first"),
         ([str(listed), str(listed)], "not an imp eval or validate report"),
-        ([str(val_a), str(val_b)], "different caches"),  # the same seeds, different scenes
-        ([str(good), str(val_a)], "give one eval report, two eval reports, or validation reports two by two"),
+        ([str(val_a), str(val_b)], "different sets"),  # the same seeds, different scenes
+        ([str(good), str(good), str(val_a)], "two by two"),
     ]
     for argv, message in cases:
-        assert main(argv) == 2, argv
-        captured = capsys.readouterr()
-        assert captured.out == "" and captured.err.count("\n") == 1 and message in captured.err, captured.err
+        result = compare(argv)
+        assert result.exit_code == 1, argv
+        assert result.stdout == "" and result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
 
 
 def test_the_gap_over_several_sets_is_the_gap_of_the_mean_of_their_aucs() -> None:
@@ -126,11 +141,11 @@ def test_the_gap_over_several_sets_is_the_gap_of_the_mean_of_their_aucs() -> Non
 
 
 def _validation_report(cache: str, errors: list) -> dict:
-    return {"val_dir": cache, "thresholds": [5.0, 10.0, 20.0],
-            "pair_errors": [[1000 + i, e] for i, e in enumerate(errors)]}
+    """What `imp validate --json` writes: one set (the cache, by its resolved path), one method."""
+    return _eval_report({"imp": errors}, name=cache.rsplit("/", 1)[-1], path=cache)
 
 
-def test_the_command_reads_validation_reports_two_by_two(tmp_path, capsys) -> None:
+def test_the_command_reads_validation_reports_two_by_two(tmp_path) -> None:
     reports = {
         "a_wide": _validation_report("/cache/wide", [1.0, 3.0]), "b_wide": _validation_report("/cache/wide", [None, 3.0]),
         "a_shift": _validation_report("/cache/shift", [2.0, 4.0]), "b_shift": _validation_report("/cache/shift", [2.0, 4.0]),
@@ -138,11 +153,13 @@ def test_the_command_reads_validation_reports_two_by_two(tmp_path, capsys) -> No
     for name, report in reports.items():
         (tmp_path / f"{name}.json").write_text(json.dumps(report))
     paths = [str(tmp_path / f"{n}.json") for n in ("a_wide", "b_wide", "a_shift", "b_shift")]
-    assert main(paths + ["--resamples", "100"]) == 0
-    out = capsys.readouterr().out
+    result = compare(paths + ["--resamples", "100"])
+    assert result.exit_code == 0
+    out = result.stdout
     assert out.startswith("mean over 2 sets, 4 pairs: a = ") and "AUC@5: a - b = +20.0" in out
     # An odd count, or one set twice, is refused in one line.
-    for argv, message in [(paths[:3], "two by two"), (paths[:2] * 2, "a different cache")]:
-        assert main(argv) == 2
-        err = capsys.readouterr().err
+    for argv, message in [(paths[:3], "two by two"), (paths[:2] * 2, "a different set")]:
+        result = compare(argv)
+        assert result.exit_code == 1
+        err = result.stderr
         assert err.count("\n") == 1 and message in err, err

@@ -9,7 +9,7 @@ from PIL import Image
 
 from impcli import ImpError
 from impcli.datasets.cache import build_cache, load_cache
-from impcli.datasets.scenes import build_scene_cache, load_depth, main, read_scene_folder, read_scene_info
+from impcli.datasets.scenes import build_scene_cache, load_depth, read_scene_folder, read_scene_info
 from impcli.datasets.synthetic import generate_pair
 
 
@@ -124,9 +124,17 @@ def test_megadepth_scene_info_pairs_are_filtered_by_overlap(tmp_path):
         read_scene_info(tmp_path / "bad.npz", tmp_path)
 
 
-def test_scene_cache_command(scene, tmp_path, capsys):
+def test_scene_cache_command(scene, tmp_path):
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
     root, _ = scene
-    assert main([str(root), str(tmp_path / "out"), "--max-keypoints", "128", "--resize", "0"]) == 0
+    ok = CliRunner().invoke(cli, ["data", "scenes", str(root), str(tmp_path / "out"), "--max-keypoints", "128",
+                                  "--resize", "0"], catch_exceptions=False)
+    assert ok.exit_code == 0, ok.output
     assert len(load_cache(tmp_path / "out")) == 1
-    assert main([str(tmp_path / "absent"), str(tmp_path / "out2")]) == 1
-    assert "error:" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    bad = CliRunner().invoke(cli, ["data", "scenes", str(empty), str(tmp_path / "out2")], catch_exceptions=False)
+    assert bad.exit_code == 1 and bad.stderr.startswith("Error: ") and bad.stderr.count("\n") == 1, bad.stderr

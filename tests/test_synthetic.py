@@ -9,9 +9,16 @@ import pytest
 import json
 
 from impcli.datasets.cache import ConcatPairs, build_cache, load_cache
-from impcli.datasets.cache import main as cache_main
+from impcli.cli.main import cli
 from impcli.datasets.groundtruth import ground_truth_matches, interpolate_depth
 from impcli.datasets.synthetic import CameraRange, SyntheticPair, TextureBank, generate_pair, rotation_angle
+
+
+def data_synthetic(argv: list[str]):
+    """`imp data synthetic ARGV`: the result, with .exit_code and .stderr."""
+    from click.testing import CliRunner
+
+    return CliRunner().invoke(cli, ["data", "synthetic", *argv], catch_exceptions=False)
 
 
 @pytest.fixture(scope="module")
@@ -218,13 +225,15 @@ def test_cache_records_its_camera_range_and_keeps_them_apart(tmp_path, texture_d
     build_cache(tmp_path / "default", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False)
     assert "baseline" not in json.loads((tmp_path / "default" / "cache.json").read_text())
     assert "gaze_offset" not in meta  # caches built before the offset was configurable still match
-    cache_main([str(tmp_path / "shifted"), "--start", "0", "--num", "1", "--max-keypoints", "128", "--textures",
-                str(texture_dir), "--baseline", "0.4", "1.0", "--max-rotation", "60", "--gaze-offset", "0.4"])
+    made = data_synthetic([str(tmp_path / "shifted"), "--start", "0", "--num", "1", "--max-keypoints", "128",
+                           "--textures", str(texture_dir), "--baseline", "0.4", "1.0", "--max-rotation", "60",
+                           "--gaze-offset", "0.4"])
+    assert made.exit_code == 0, made.output
     assert json.loads((tmp_path / "shifted" / "cache.json").read_text())["gaze_offset"] == 0.4
     with pytest.raises(ValueError):  # same baselines, other gaze offset
         build_cache(tmp_path / "shifted", 0, 2, max_keypoints=128, texture_dir=texture_dir, progress=False, cameras=wide)
-    with pytest.raises(SystemExit):
-        cache_main([str(tmp_path / "bad"), "--gaze-offset", "-1"])
+    bad = data_synthetic([str(tmp_path / "bad"), "--gaze-offset", "-1", "--procedural-textures"])
+    assert bad.exit_code == 1 and bad.stderr.startswith("Error: ") and bad.stderr.count("\n") == 1, bad.stderr
 
 
 def test_concatenated_caches_read_as_one(tmp_path, texture_dir):
@@ -284,5 +293,33 @@ def test_cache_records_repeated_surfaces_and_keeps_them_apart(tmp_path, texture_
     with pytest.raises(ValueError):
         build_cache(tmp_path / "bad", 0, 1, max_keypoints=128, texture_dir=texture_dir, progress=False, repeated=-0.1)
     assert not (tmp_path / "bad").exists()
-    with pytest.raises(SystemExit):  # the command line says so in one line
-        cache_main([str(tmp_path / "bad"), "--repeated", "2"])
+    bad = data_synthetic([str(tmp_path / "bad"), "--repeated", "2", "--procedural-textures"])
+    assert bad.exit_code == 2 and "--repeated" in bad.stderr  # click's usage error names the option
+
+
+def test_without_a_texture_folder_the_pairs_are_procedural(tmp_path):
+    # No photographs anywhere: procedural stand-ins give a textured, reproducible pair.
+    bank = TextureBank(None)
+    assert bank.procedural and bank.files == []
+    a, b = generate_pair(2, None, size=(320, 240)), generate_pair(2, bank, size=(320, 240))
+    assert np.array_equal(a.image0, b.image0)
+    assert a.image0.std() > 10 and (a.depth0 > 0).mean() > 0.9
+    build_cache(tmp_path / "proc", 2, 1, max_keypoints=128, progress=False)
+    assert json.loads((tmp_path / "proc" / "cache.json").read_text())["texture_dir"] is None
+    assert len(load_cache(tmp_path / "proc")) == 1
+
+
+def test_the_command_asks_for_textures_by_name(tmp_path, texture_dir):
+    none = data_synthetic([str(tmp_path / "a"), "--num", "1"])
+    assert none.exit_code == 1 and "--textures DIR" in none.stderr and "--procedural-textures" in none.stderr
+    both = data_synthetic([str(tmp_path / "a"), "--num", "1", "--textures", str(texture_dir), "--procedural-textures"])
+    assert both.exit_code == 1 and "not both" in both.stderr
+    assert not (tmp_path / "a").exists()
+
+
+def test_the_commands_camera_defaults_are_the_libraries():
+    from impcli.cli import data
+
+    default = CameraRange()
+    assert (data.BASELINE, data.MAX_ROTATION_DEG, data.GAZE_OFFSET) == (default.baseline, default.max_rotation_deg,
+                                                                       default.gaze_offset)

@@ -267,26 +267,32 @@ def test_held_out_validation_scores_blocks_at_the_matchers_threshold(tiny_cache,
     from impcli.training.validate import validate
 
     val = str(tiny_cache / "val")
-    base = validate(str(random_weights), val, num_pairs=5, threads=1)
-    assert base["pairs"] == 2  # the cache has 2 pairs
-    assert len(base["precision_per_block"]) == len(base["recall_per_block"]) == 3
-    auc = base["pose_auc_5_10_20"]
+    base = validate(str(random_weights), val, num_pairs=5, threads=1).sets[0]
+    summary = base.summaries[0]
+    assert summary.num_pairs == 2  # the cache has 2 pairs
+    assert len(summary.precision_per_block) == len(summary.recall_per_block) == 3
+    auc = summary.auc
     assert 0.0 <= auc[0] <= auc[1] <= auc[2] <= 1.0
 
     # A stricter threshold reaches the per-block metrics too: fewer ground-truth matches found.
-    strict = validate(str(random_weights), val, num_pairs=2, threads=1, match_threshold=0.9)
-    assert sum(strict["recall_per_block"]) < sum(base["recall_per_block"])
+    strict = validate(str(random_weights), val, num_pairs=2, threads=1, match_threshold=0.9).sets[0].summaries[0]
+    assert sum(strict.recall_per_block) < sum(summary.recall_per_block)
 
     # No probability exceeds 1: no matches, no pose, every pair a failure; skipped metrics are absent.
-    none = validate(str(random_weights), val, num_pairs=2, threads=1, blocks=False, match_threshold=1.0)
-    assert "precision_per_block" not in none and "recall_per_block" not in none
-    assert none["pose_failures"] == 2 and none["pose_auc_5_10_20"] == [0.0, 0.0, 0.0]
+    none = validate(str(random_weights), val, num_pairs=2, threads=1, blocks=False, match_threshold=1.0).sets[0]
+    assert none.summaries[0].precision_per_block is None and none.summaries[0].recall_per_block is None
+    assert none.summaries[0].failures == 2 and none.summaries[0].auc == [0.0, 0.0, 0.0]
 
 
-def test_held_out_validation_command_reports_bad_input_in_one_line(tiny_cache, random_weights, tmp_path,
-                                                                   capsys) -> None:
-    from impcli.training.validate import main
+def _imp(argv: list[str]):
+    from click.testing import CliRunner
 
+    from impcli.cli.main import cli
+
+    return CliRunner().invoke(cli, [str(a) for a in argv], catch_exceptions=False)
+
+
+def test_held_out_validation_command_reports_bad_input_in_one_line(tiny_cache, random_weights, tmp_path) -> None:
     val = str(tiny_cache / "val")
     cases = [
         ([str(tmp_path / "missing.pt"), "--val", val], "matcher weights not found"),
@@ -296,35 +302,37 @@ def test_held_out_validation_command_reports_bad_input_in_one_line(tiny_cache, r
         ([str(random_weights), "--val", val, "--pairs", "0"], "at least 1"),
     ]
     for argv, message in cases:
-        assert main(argv) == 2, argv
-        captured = capsys.readouterr()
-        assert captured.out == "" and captured.err.count("\n") == 1 and message in captured.err, captured.err
+        result = _imp(["validate", *argv])
+        assert result.exit_code == 1, argv
+        assert result.stdout == "" and result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
 
 
-def test_validation_reports_compare_pair_by_pair(tiny_cache, random_weights, tmp_path, capsys) -> None:
-    from impcli.evaluation.paired import main as paired_main
-    from impcli.training.validate import main
-
+def test_validation_reports_compare_pair_by_pair(tiny_cache, random_weights, tmp_path) -> None:
     val = str(tiny_cache / "val")
     reports = [tmp_path / "a.json", tmp_path / "b.json"]
     for path in reports:
-        assert main([str(random_weights), "--val", val, "--no-blocks", "--threads", "1", "--json", str(path)]) == 0
-        printed = json.loads(capsys.readouterr().out)
-        assert "pair_errors" not in printed  # the console gets the summary, the file every pair
+        result = _imp(["validate", random_weights, "--val", val, "--no-blocks", "--threads", "1", "--json", path])
+        assert result.exit_code == 0, result.output
+        assert "val: 2 pose pairs" in result.stdout and "per block" not in result.stdout
+    # The report imp eval writes: one set (the cache, by its resolved path), one method, every pair.
     written = json.loads(reports[0].read_text())
-    assert [seed for seed, _ in written["pair_errors"]] == [1_000_000, 1_000_001]
-    assert written["val_dir"] == str((tiny_cache / "val").resolve())
-    assert written["thresholds"] == [5.0, 10.0, 20.0]
-    assert all(err is None or err >= 0 for _, err in written["pair_errors"])
-    assert written["pose_auc_5_10_20"] == printed["pose_auc_5_10_20"]
+    (one_set,) = written["sets"]
+    assert one_set["path"] == str((tiny_cache / "val").resolve()) and one_set["thresholds"] == [5.0, 10.0, 20.0]
+    assert [(r["name0"], r["method"]) for r in one_set["pairs"]] == [("seed1000000/0", "imp"), ("seed1000001/0", "imp")]
+    assert all(r["error"] is None or r["error"] >= 0 for r in one_set["pairs"])
+    assert "precision_per_block" not in one_set["methods"][0]
 
     # The same weights twice: no gap on any threshold.
-    assert paired_main([str(p) for p in reports]) == 0
-    out = capsys.readouterr().out
-    assert "2 pairs" in out and out.count("a - b = +0.0  [+0.0, +0.0]") == 3
+    result = _imp(["compare", *reports])
+    assert result.exit_code == 0
+    assert "2 pairs" in result.stdout and result.stdout.count("a - b = +0.0  [+0.0, +0.0]") == 3
 
-    # A summary without per-pair errors cannot be paired.
-    bare = tmp_path / "bare.json"
-    bare.write_text(json.dumps({k: v for k, v in written.items() if k != "pair_errors"}))
-    assert paired_main([str(reports[0]), str(bare)]) == 2
-    assert "no per-pair errors" in capsys.readouterr().err
+    # With blocks, the console shows them and the report carries them.
+    result = _imp(["validate", random_weights, "--val", val, "--threads", "1", "--json", tmp_path / "c.json"])
+    assert result.exit_code == 0 and "per block  precision" in result.stdout
+    assert len(json.loads((tmp_path / "c.json").read_text())["sets"][0]["methods"][0]["recall_per_block"]) == 3
+
+
+def test_training_that_renders_pairs_asks_for_textures(tmp_path) -> None:
+    result = _imp(["train", "--data", tmp_path / "train", "--out", tmp_path / "run", "--generate", "2"])
+    assert result.exit_code == 1 and "--textures DIR" in result.stderr and result.stderr.count("\n") == 1

@@ -10,12 +10,16 @@ from __future__ import annotations
 import click
 
 from .. import __version__
+from .average import average_command
 from .batch import batch
 from .bench import bench
+from .compare import compare_command
+from .data import data
 from .eval import eval_command
 from .info import info
 from .match import match
 from .train import train_command
+from .validate import validate_command
 from .viz import viz
 
 HELP = """Match local features between two images and estimate their two-view geometry
@@ -29,7 +33,11 @@ Examples:
   imp batch pairs.txt --images DIR --out OUT     many pairs, cached, resumable
   imp batch pairs.txt --images DIR --out OUT --colmap OUT/database.db
   imp eval SETDIR                                accuracy on pairs with ground truth
+  imp compare eval.json --set S --methods A,B    is the AUC gap real? (paired bootstrap)
+  imp data synthetic CACHE --textures PHOTOS     build a training cache of synthetic pairs
   imp train --data CACHE --out RUN --generate N  train the matcher on synthetic scenes
+  imp validate RUN/model.pt --val CACHE          held-out accuracy of trained weights
+  imp average A.pt B.pt --out SOUP.pt            weight average of fine-tunes of one model
   imp bench --threads 2                          matcher speed and memory, IMP vs EIMP
   imp info                                       versions, devices, weight files
 
@@ -48,6 +56,10 @@ cli.add_command(match)
 cli.add_command(batch)
 cli.add_command(viz)
 cli.add_command(eval_command)
+cli.add_command(compare_command)
+cli.add_command(data)
 cli.add_command(train_command)
+cli.add_command(validate_command)
+cli.add_command(average_command)
 cli.add_command(bench)
 cli.add_command(info)

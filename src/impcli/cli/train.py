@@ -7,11 +7,12 @@ import click
 from ..features import EXTRACTORS, extractor_class
 from ..pipeline.options import MatcherOptions
 from .common import user_errors
+from .data import texture_folder, texture_options
 
 
 @click.command("train")
 @click.option("--data", "train_dirs", required=True, multiple=True, type=click.Path(file_okay=False),
-              help="Training cache folder (built with --generate, or by `python -m impcli.datasets.cache`); "
+              help="Training cache folder (built with --generate, or by `imp data synthetic`); "
                    "repeat to train on several caches at once.")
 @click.option("--val", "val_dir", type=click.Path(file_okay=False), default=None,
               help="Validation cache folder: precision / recall per block are logged.")
@@ -21,8 +22,7 @@ from .common import user_errors
               help="Build this many synthetic training pairs into --data first (existing shards are kept).")
 @click.option("--generate-val", type=int, default=0, show_default=True,
               help="Build this many validation pairs into --val first.")
-@click.option("--textures", type=click.Path(exists=True, file_okay=False), default=None,
-              help="Folder of photographs used as textures (default ../shared/data/textures).")
+@texture_options
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes for building data.")
 @click.option("--features", type=click.Choice(EXTRACTORS), default=MatcherOptions.features, show_default=True,
               help="Feature type the matcher is trained for.")
@@ -52,7 +52,7 @@ from .common import user_errors
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--val-every", type=int, default=500, show_default=True)
 @user_errors
-def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures, workers, features, feature_weights,
+def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures, procedural, workers, features, feature_weights,
                   steps, batch_size, num_keypoints, num_blocks, lr, warmup_steps, decay_start, init_weights,
                   no_pose_loss, group_by_size, crop_probability, crop_min_fraction, device, threads, seed, val_every):
     """Train the IMP matcher. Rerun the same command to resume from the last checkpoint.
@@ -83,8 +83,10 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
     from .. import ImpError
     from ..devices import resolve_device
 
+    # Textures matter only when pairs are rendered; training on built caches needs none.
+    folder = texture_folder(textures, procedural) if (generate or generate_val) else None
     try:
-        path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=textures,
+        path = run_training(cfg, generate=generate, generate_val=generate_val, workers=workers, texture_dir=folder,
                             feature_weights=feature_weights, log=lambda line: click.echo(line, err=True))
     except torch.OutOfMemoryError:
         # Memory grows with the batch and the square of the keypoint count (attention, Sinkhorn).

@@ -31,13 +31,13 @@ shards that exist.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
 import sys
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,6 +166,11 @@ def write_shard(path: Path, records: list[dict]) -> dict[str, np.ndarray]:
     return arrays
 
 
+def _seeds_in(path: str) -> int:
+    """How many seeds a shard covers, from its name (shard_<first seed>_<count>.npz)."""
+    return int(Path(path).stem.rsplit("_", 1)[1])
+
+
 def _build_shard_task(args: tuple) -> dict:
     # One OpenCV thread per worker process: the parallelism is across processes.
     cv2.setNumThreads(1)
@@ -189,7 +194,7 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
                 texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
                 size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
                 extractor_weights: str | Path | None = None, cameras: CameraRange = CameraRange(),
-                repeated: float = 0.0) -> list[Path]:
+                repeated: float = 0.0, on_progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
 
     ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say);
@@ -198,6 +203,8 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
     and an interrupted build resumes where it stopped (existing shards are skipped).
+    ``progress`` prints a line per shard on stderr; ``on_progress(seeds done, seeds)`` is
+    called after each shard instead, for a progress bar.
     """
     repeated = repeated_probability(repeated)
     out = Path(out_dir)
@@ -211,12 +218,17 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]
     t0 = time.perf_counter()
-    done_pairs = 0
+    done_pairs = done_seeds = 0
     paths = []
+    if on_progress:
+        on_progress(0, int(num_pairs))
 
     def report(i: int, summary: dict) -> None:
-        nonlocal done_pairs
+        nonlocal done_pairs, done_seeds
         paths.append(Path(summary["path"]))
+        done_seeds += _seeds_in(summary["path"])
+        if on_progress:
+            on_progress(done_seeds, int(num_pairs))
         if not progress:
             return
         name = Path(summary["path"]).name
@@ -340,41 +352,3 @@ class ConcatPairs:
 def load_cache(root: str | Path, max_shards_in_memory: int | None = None) -> CachedPairs:
     """Open a cache folder built by :func:`build_cache`."""
     return CachedPairs(root, max_shards_in_memory)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m impcli.datasets.cache",
-                                     description="Build a cache of synthetic training pairs (RootSIFT features + ground truth).")
-    parser.add_argument("out", help="cache folder")
-    parser.add_argument("--start", type=int, default=0, help="first seed")
-    parser.add_argument("--num", type=int, default=4000, help="number of pairs (seeds)")
-    parser.add_argument("--workers", type=int, default=1, help="processes")
-    parser.add_argument("--max-keypoints", type=int, default=1024)
-    parser.add_argument("--textures", default=None, help="folder of texture photographs")
-    parser.add_argument("--shard-size", type=int, default=200)
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
-    default = CameraRange()
-    parser.add_argument("--baseline", type=float, nargs=2, metavar=("LOW", "HIGH"), default=list(default.baseline),
-                        help="camera distance as a fraction of the distance to the scene (log-uniform)")
-    parser.add_argument("--max-rotation", type=float, default=default.max_rotation_deg, help="degrees")
-    parser.add_argument("--gaze-offset", type=float, default=default.gaze_offset,
-                        help="spread of the second camera's looked-at point, as a fraction of the distance "
-                             "(larger: the common structure moves further across the image)")
-    parser.add_argument("--repeated", type=float, default=0.0,
-                        help="probability that a surface carries a repeated pattern (facade windows, tiles)")
-    args = parser.parse_args(argv)
-    try:
-        cameras = CameraRange(tuple(args.baseline), args.max_rotation, args.gaze_offset)
-        repeated = repeated_probability(args.repeated)
-    except ValueError as exc:
-        parser.error(str(exc))
-    paths = build_cache(args.out, args.start, args.num, workers=args.workers, max_keypoints=args.max_keypoints,
-                        texture_dir=args.textures, shard_size=args.shard_size, size=(args.width, args.height),
-                        cameras=cameras, repeated=repeated)
-    print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -26,10 +26,10 @@ image is resized to it (nearest neighbour: depth must not be blended across edge
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,8 +182,11 @@ def pair_record(pair: ScenePair, index: int, extractor, resize: int | None) -> d
 
 def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str = "rootsift",
                       max_keypoints: int = 1024, resize: int | None = 640, shard_size: int = 200,
-                      feature_weights: PathLike | None = None, progress: bool = True) -> list[Path]:
+                      feature_weights: PathLike | None = None, progress: bool = True,
+                      on_progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """Write training shards for real pairs; shards that exist are kept (the build resumes).
+
+    ``on_progress(pairs done, pairs)`` is called after each shard (a progress bar).
 
     A pair whose files cannot be read is skipped with a message, not fatal: large real
     datasets always hold a few broken files.
@@ -216,43 +219,10 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
             paths.pop()
             continue
         write_shard(path, records)
+        if on_progress:
+            on_progress(first + count, len(pairs))
         if progress:
             done = first + count
             print(f"{path.name}: {len(records)} pairs, {done}/{len(pairs)} done, "
                   f"{done / (time.perf_counter() - t0):.2f} pairs/s", file=sys.stderr, flush=True)
     return paths
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m impcli.datasets.scenes",
-        description="Build a training cache from real images with depth and poses (MegaDepth-style).")
-    parser.add_argument("source", help="a scene folder, or a MegaDepth scene_info .npz (then give --root)")
-    parser.add_argument("out", help="cache folder")
-    parser.add_argument("--root", default=None, help="MegaDepth root the scene_info paths are relative to")
-    parser.add_argument("--min-overlap", type=float, default=0.1)
-    parser.add_argument("--max-overlap", type=float, default=0.7)
-    parser.add_argument("--features", default="rootsift", choices=["rootsift", "superpoint"])
-    parser.add_argument("--feature-weights", default=None, help="SuperPoint weights file")
-    parser.add_argument("--max-keypoints", type=int, default=1024)
-    parser.add_argument("--resize", type=int, default=640, help="long side for extraction (0: full size)")
-    args = parser.parse_args(argv)
-    try:
-        source = Path(args.source)
-        if source.is_dir():
-            pairs = read_scene_folder(source)
-        else:
-            pairs = read_scene_info(source, args.root or source.parent, args.min_overlap, args.max_overlap)
-        if not pairs:
-            raise ImpError(f"no pairs in {source}")
-        paths = build_scene_cache(args.out, pairs, args.features, args.max_keypoints, args.resize or None,
-                                  feature_weights=args.feature_weights)
-    except ImpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(f"{len(paths)} shards in {args.out}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

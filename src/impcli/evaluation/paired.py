@@ -1,16 +1,18 @@
 """Is one method really better than another on the same pairs? A paired bootstrap of the AUC gap.
 
-    python -m impcli.evaluation.paired eval.json --set strecha_wide --methods eimp,nnrt
-    python -m impcli.evaluation.paired old.json new.json --set strecha_wide --methods imp
-    python -m impcli.evaluation.paired learned.json baselines.json --set rgbd --methods eimp,nnrt
-    python -m impcli.evaluation.paired val_a.json val_b.json
-    python -m impcli.evaluation.paired a_default.json b_default.json a_wide.json b_wide.json
+    imp compare eval.json --set strecha_wide --methods eimp,nnrt
+    imp compare old.json new.json --set strecha_wide --methods imp
+    imp compare learned.json baselines.json --set rgbd --methods eimp,nnrt
+    imp compare val_a.json val_b.json
+    imp compare a_default.json b_default.json a_wide.json b_wide.json
 
-The first form compares two methods of one ``imp eval --json`` report, the second one method
-across two reports (two weight files on the same pairs), the third a method of one report with
-a method of another. The last two read reports of ``python -m impcli.training.validate --json``:
-two on one held-out set, or several two by two (a1 b1 a2 b2 ..., one set each), where the gap
-is that of the mean of the per-set AUCs, the statistic of a selection rule over several sets.
+Every report is the one ``imp eval --json`` writes (``imp validate --json`` writes the same,
+with one set, the cache, and one method). The first form compares two methods of one report,
+the second one method across two reports (two weight files on the same pairs), the third a
+method of one report with a method of another. Reports come two by two (a1 b1 a2 b2 ...,
+one set each): with several sets the gap is that of the mean of the per-set AUCs, the
+statistic of a selection rule over several sets. A report with one set needs no --set, a set
+with one method no --methods.
 
 On a few dozen pairs one pair moves AUC@10 by several points, so a gap between two methods
 means little without its spread. The pairs are resampled with replacement, the same draw for
@@ -19,10 +21,8 @@ both methods, so what the two share (hard pairs are hard for both) cancels in th
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,24 +100,14 @@ def _error(value) -> float:
     return math.inf if value is None else float(value)
 
 
-def eval_errors(report: dict, set_name: str, method: str) -> tuple[dict[tuple[str, str], float], list[float]]:
-    """Per-pair errors of `method` on `set_name` in an ``imp eval --json`` report, and its thresholds."""
-    sets = {s["name"]: s for s in report["sets"]}
-    if set_name not in sets:
-        raise ImpError(f"no set {set_name!r} in the report; it has {', '.join(sets) or 'none'}")
-    chosen = sets[set_name]
-    errors = {(r["name0"], r["name1"]): _error(r["error"]) for r in chosen["pairs"] if r["method"] == method}
-    if not errors:
-        known = sorted({r["method"] for r in chosen["pairs"]})
-        raise ImpError(f"no method {method!r} on {set_name}; the report has {', '.join(known) or 'none'}")
-    return errors, [float(t) for t in chosen["thresholds"]]
+@dataclass(frozen=True)
+class _Side:
+    """One method on one set of one report: its per-pair errors by (name0, name1)."""
 
-
-def validation_errors(report: dict) -> tuple[dict[int, float], list[float]]:
-    """Per-pair errors of a ``python -m impcli.training.validate --json`` report by seed, and its thresholds."""
-    if "pair_errors" not in report or "thresholds" not in report:
-        raise ImpError("the validation report has no per-pair errors (write it with validate --json)")
-    return {int(seed): _error(err) for seed, err in report["pair_errors"]}, [float(t) for t in report["thresholds"]]
+    label: str
+    set_path: str | None
+    errors: dict[tuple[str, str], float]
+    thresholds: list[float]
 
 
 def _read(path: str) -> dict:
@@ -127,112 +117,91 @@ def _read(path: str) -> dict:
         raise ImpError(f"report not found: {path}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ImpError(f"cannot read the report {path}: {exc}") from None
-    if not isinstance(report, dict):
+    if not isinstance(report, dict) or not isinstance(report.get("sets"), list):
         raise ImpError(f"{path} is not an imp eval or validate report")
     return report
 
 
-def _aligned(errors_a: dict, errors_b: dict) -> tuple[list[float], list[float]]:
-    if errors_a.keys() != errors_b.keys():
-        only_a, only_b = len(errors_a.keys() - errors_b.keys()), len(errors_b.keys() - errors_a.keys())
+def _choose_set(report: dict, path: str, set_name: str | None) -> dict:
+    sets = {s["name"]: s for s in report["sets"]}
+    if set_name is None:
+        if len(sets) != 1:
+            raise ImpError(f"{path} holds {len(sets)} sets; give --set")
+        return next(iter(sets.values()))
+    if set_name not in sets:
+        raise ImpError(f"no set {set_name!r} in the report; it has {', '.join(sets) or 'none'}")
+    return sets[set_name]
+
+
+def _side(report: dict, path: str, set_name: str | None, method: str | None, label: str | None = None) -> _Side:
+    """The errors of `method` on the chosen set of `report` (the set's only method if None)."""
+    chosen = _choose_set(report, path, set_name)
+    known = sorted({r["method"] for r in chosen["pairs"]})
+    if method is None:
+        if len(known) != 1:
+            raise ImpError(f"{path} holds {len(known)} methods on {chosen['name']}; give --methods")
+        method = known[0]
+    errors = {(r["name0"], r["name1"]): _error(r["error"]) for r in chosen["pairs"] if r["method"] == method}
+    if not errors:
+        raise ImpError(f"no method {method!r} on {chosen['name']}; the report has {', '.join(known) or 'none'}")
+    return _Side(label or f"{method} ({path})", chosen.get("path"), errors, [float(t) for t in chosen["thresholds"]])
+
+
+def _aligned(a: _Side, b: _Side) -> tuple[list[float], list[float]]:
+    if a.errors.keys() != b.errors.keys():
+        only_a, only_b = len(a.errors.keys() - b.errors.keys()), len(b.errors.keys() - a.errors.keys())
         raise ImpError(f"the two sides do not cover the same pairs ({only_a} only in the first, "
                        f"{only_b} only in the second)")
-    keys = sorted(errors_a)
-    return [errors_a[k] for k in keys], [errors_b[k] for k in keys]
+    keys = sorted(a.errors)
+    return [a.errors[k] for k in keys], [b.errors[k] for k in keys]
 
 
-def _compare_evals(reports: list[dict], paths: Sequence[str], set_name: str | None,
-                   methods: Sequence[str]) -> tuple[list[str], list, list[float]]:
-    if set_name is None:
-        raise ImpError("eval reports need --set")
-    if len(reports) == 1 and len(methods) != 2:
-        raise ImpError("one eval report needs --methods A,B")
-    if len(reports) == 2 and len(methods) not in (1, 2):
-        raise ImpError("two eval reports need --methods M (in both) or A,B (A from the first, B from the second)")
-    names = list(methods) * (2 // len(methods))
-    sides = [(reports[0], names[0]), (reports[-1], names[1])]
-    labels = names if len(reports) == 1 else [f"{names[0]} ({paths[0]})", f"{names[1]} ({paths[1]})"]
-    try:
-        (errors_a, thresholds), (errors_b, _) = (eval_errors(r, set_name, m) for r, m in sides)
-    except (KeyError, TypeError, ValueError):
-        raise ImpError("an eval report is incomplete (write it with imp eval --json)") from None
-    return labels, [_aligned(errors_a, errors_b)], thresholds
-
-
-def _compare_validations(reports: list[dict], paths: Sequence[str]) -> tuple[list[str], list, list[float]]:
-    """Reports two by two (a1 b1 a2 b2 ...), each two on one cache, the caches all different."""
+def _two_by_two(reports: list[dict], paths: Sequence[str], set_name: str | None,
+                methods: Sequence[str]) -> list[tuple[_Side, _Side]]:
+    """Reports a1 b1 a2 b2 ...: method A (or M, or the only one) of a_k against B of b_k."""
     if len(reports) % 2:
-        raise ImpError("validation reports come two by two (a b, or a1 b1 a2 b2 ... one cache each)")
-    groups, caches, thresholds = [], [], None
+        raise ImpError("reports come two by two (a b, or a1 b1 a2 b2 ... one set each)")
+    if len(methods) > 2:
+        raise ImpError("--methods takes M (in both) or A,B (A from the first, B from the second)")
+    names = (list(methods) * 2)[:2] if methods else [None, None]
+    groups = []
     for k in range(0, len(reports), 2):
-        first, second = reports[k], reports[k + 1]
-        if first.get("val_dir") != second.get("val_dir"):
-            # Caches reuse seeds (each set starts its own range), so seeds alone could pair
-            # different scenes.
-            raise ImpError(f"the validation reports come from different caches: {first.get('val_dir')} "
-                           f"and {second.get('val_dir')}")
-        caches.append(first.get("val_dir"))
-        try:
-            (errors_a, set_thresholds), (errors_b, _) = (validation_errors(r) for r in (first, second))
-        except (TypeError, ValueError):
-            raise ImpError("a validation report is incomplete (write it with validate --json)") from None
-        if thresholds is not None and set_thresholds != thresholds:
-            raise ImpError("the validation reports use different AUC thresholds")
-        thresholds = set_thresholds
-        groups.append(_aligned(errors_a, errors_b))
-    if len(set(caches)) < len(caches):
-        raise ImpError("each two reports must come from a different cache (a set counted twice weighs double)")
-    if len(groups) == 1:
-        return list(paths), groups, thresholds
-    return [", ".join(paths[0::2]), ", ".join(paths[1::2])], groups, thresholds
+        a = _side(reports[k], paths[k], set_name, names[0])
+        b = _side(reports[k + 1], paths[k + 1], set_name, names[1])
+        if a.set_path is not None and b.set_path is not None and a.set_path != b.set_path:
+            # Validation caches reuse seed ranges, so pair names alone could pair different scenes.
+            raise ImpError(f"the reports score different sets: {a.set_path} and {b.set_path}")
+        groups.append((a, b))
+    sets = [a.set_path for a, _ in groups if a.set_path is not None]
+    if len(set(sets)) < len(sets):
+        raise ImpError("each two reports must score a different set (a set counted twice weighs double)")
+    return groups
 
 
 def compare_reports(paths: Sequence[str], set_name: str | None = None, methods: Sequence[str] = (),
                     **bootstrap) -> tuple[str, str, int, list[PairedDifference]]:
     """The command's work: (label a, label b, number of pairs, differences).
 
-    Several sets (validation reports two by two): the gap in the mean of the per-set AUCs.
+    Several sets (reports two by two): the gap in the mean of the per-set AUCs.
     """
+    if not paths:
+        raise ImpError("give one report (two methods) or reports two by two")
     reports = [_read(p) for p in paths]
-    is_eval = ["sets" in r for r in reports]
-    if not reports or (all(is_eval) and len(reports) > 2):
-        raise ImpError("give one eval report (two methods) or two reports")
-    if all(is_eval):
-        labels, groups, thresholds = _compare_evals(reports, paths, set_name, methods)
-    elif len(reports) >= 2 and not any(is_eval):
-        labels, groups, thresholds = _compare_validations(reports, paths)
-    else:
-        raise ImpError("give one eval report, two eval reports, or validation reports two by two")
-    diffs = paired_mean_auc_difference(groups, thresholds, **bootstrap)
-    return labels[0], labels[1], sum(len(a) for a, _ in groups), diffs
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m impcli.evaluation.paired", description=__doc__.split("\n")[0])
-    parser.add_argument("reports", nargs="+", help="one imp eval --json report, two reports, or validation reports two by two")
-    parser.add_argument("--set", dest="set_name", help="the set to compare on (eval reports)")
-    parser.add_argument("--methods", default="", help="A,B (one eval report, or A from the first of two), or M in both")
-    parser.add_argument("--resamples", type=int, default=2000)
-    parser.add_argument("--level", type=float, default=0.95, help="interval level")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
-        label_a, label_b, n, diffs = compare_reports(args.reports, args.set_name, methods,
-                                                     num_resamples=args.resamples, level=args.level, seed=args.seed)
-    except ImpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    where = f"{args.set_name}, " if args.set_name else ""
-    if len(args.reports) > 2:
-        where = f"mean over {len(args.reports) // 2} sets, "
-    print(f"{where}{n} pairs: a = {label_a}, b = {label_b}; AUC points, "
-          f"{args.resamples} paired resamples, {100 * args.level:g}% interval")
-    for d in diffs:
-        print(f"AUC@{d.threshold:g}: a - b = {100 * d.difference:+.1f}  [{100 * d.low:+.1f}, {100 * d.high:+.1f}]  "
-              f"a better in {100 * d.prob_a_better:.0f}% of resamples")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+        if len(reports) == 1:
+            if len(methods) != 2:
+                raise ImpError("one report needs --methods A,B")
+            groups = [tuple(_side(reports[0], paths[0], set_name, m, label=m) for m in methods)]
+        else:
+            groups = _two_by_two(reports, paths, set_name, methods)
+    except (KeyError, TypeError, ValueError):
+        raise ImpError("a report is incomplete (write it with imp eval --json or imp validate --json)") from None
+    thresholds = groups[0][0].thresholds
+    if any(side.thresholds != thresholds for group in groups for side in group):
+        raise ImpError("the reports use different AUC thresholds")
+    diffs = paired_mean_auc_difference([_aligned(a, b) for a, b in groups], thresholds, **bootstrap)
+    if len(groups) == 1:
+        label_a, label_b = groups[0][0].label, groups[0][1].label
+    else:
+        label_a, label_b = ", ".join(paths[0::2]), ", ".join(paths[1::2])
+    return label_a, label_b, sum(len(a.errors) for a, _ in groups), diffs

@@ -115,6 +115,13 @@ def score_pose_pair(pair: PosePair, method: Method, f0: Features, f1: Features) 
                    error_R=err_R, error_t=err_t)
 
 
+def unscored_record(pair: Pair, method: str, f0: Features, f1: Features) -> PairRecord:
+    """A pair the method was not run on (too few keypoints to match): a failure, never skipped."""
+    out = Outcome(np.zeros((0, 2), np.int64), None, None, 0, 0.0, ["few_keypoints"])
+    extra = {"error_R": math.inf, "error_t": math.inf} if isinstance(pair, PosePair) else {}
+    return _record(pair, method, f0, f1, out, np.zeros(0, bool), math.inf, 0.0, **extra)
+
+
 def score_homography_pair(pair: HomographyPair, method: Method, f0: Features, f1: Features) -> PairRecord:
     """Run `method`, estimate H from its matches, and score H and the matches.
 

@@ -1,6 +1,6 @@
 """Averaging the weights of several fine-tunes of one model ("model soup").
 
-    python -m impcli.training.average A.pt B.pt [C.pt ...] --out SOUP.pt
+    imp average A.pt B.pt [C.pt ...] --out SOUP.pt
 
 Runs fine-tuned from the same weights with different seeds or data stay in one basin of the
 loss, so their uniform average is a model of the same size and speed whose accuracy varies less
@@ -11,14 +11,12 @@ started are checked and a mismatch is an error unless ``allow_different_init`` i
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import torch
 
 from .. import ImpError
-from ..models.imp import IMP, load_weights, save_model
+from ..models.imp import IMP, load_weights
 
 
 def _init_weights(meta: dict) -> str | None:
@@ -58,24 +56,3 @@ def average_models(paths: list[str | Path], allow_different_init: bool = False) 
     soup.load_state_dict(averaged)
     meta = {"average_of": [str(p) for p in paths], "ingredients": metas}
     return soup.eval(), meta
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Average the weights of fine-tunes of one model.")
-    parser.add_argument("weights", nargs="+", help="two or more impcli matcher weight files")
-    parser.add_argument("--out", required=True, help="where to write the averaged weights")
-    parser.add_argument("--allow-different-init", action="store_true",
-                        help="average runs even if their records name different starting weights")
-    args = parser.parse_args(argv)
-    try:
-        model, meta = average_models(args.weights, args.allow_different_init)
-        save_model(model, Path(args.out), meta)
-    except ImpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out}: the average of {len(args.weights)} files")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,135 @@
+"""`imp data`: build training caches, from synthetic scenes (`synthetic`) or real images with depth (`scenes`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..features import EXTRACTORS
+from .common import user_errors
+from .progress import progress_bar
+
+#: The defaults of datasets.synthetic.CameraRange, restated so that `imp --help` imports no numpy;
+#: a test checks that they agree.
+BASELINE = (0.05, 0.8)
+MAX_ROTATION_DEG = 45.0
+GAZE_OFFSET = 0.08
+
+
+def texture_options(func):
+    """--textures DIR and --procedural-textures, for every command that renders synthetic pairs."""
+    func = click.option("--procedural-textures", "procedural", is_flag=True,
+                        help="No photographs: procedural surfaces only (works anywhere; less natural "
+                             "surfaces than photos).")(func)
+    return click.option("--textures", type=click.Path(exists=True, file_okay=False), default=None, metavar="DIR",
+                        help="Folder of photographs (any photos) cropped into surface textures.")(func)
+
+
+def texture_folder(textures: str | None, procedural: bool) -> str | None:
+    """The texture folder to render with, None for procedural textures; ImpError if neither is chosen."""
+    from .. import ImpError
+
+    if textures and procedural:
+        raise ImpError("give --textures DIR or --procedural-textures, not both")
+    if not textures and not procedural:
+        raise ImpError("synthetic pairs need textures: give --textures DIR (a folder of photographs) "
+                       "or --procedural-textures")
+    return textures
+
+
+@click.group("data")
+def data() -> None:
+    """Build a training cache (features and ground-truth matches, in shards) for `imp train --data`.
+
+    \b
+    Examples:
+      imp data synthetic cache/train --num 4000 --textures photos/
+      imp data synthetic cache/wide --start 2000000 --num 1600 --baseline 0.3 1.1 --max-rotation 60 --textures photos/
+      imp data scenes my_scene/ cache/my_scene
+      imp data scenes scene_info/0015.npz cache/md0015 --root /data/megadepth
+    """
+
+
+@data.command("synthetic")
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--start", type=click.IntRange(min=0), default=0, show_default=True, help="First seed.")
+@click.option("--num", type=click.IntRange(min=1), default=4000, show_default=True, help="Number of pairs (seeds).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Processes.")
+@click.option("--max-keypoints", type=click.IntRange(1, 32767), default=1024, show_default=True,
+              help="RootSIFT keypoints per view.")
+@texture_options
+@click.option("--shard-size", type=click.IntRange(min=1), default=200, show_default=True, help="Pairs per shard file.")
+@click.option("--width", type=click.IntRange(min=16), default=640, show_default=True)
+@click.option("--height", type=click.IntRange(min=16), default=480, show_default=True)
+@click.option("--baseline", type=(float, float), default=BASELINE, show_default=True, metavar="LOW HIGH",
+              help="Camera distance as a fraction of the distance to the scene (log-uniform).")
+@click.option("--max-rotation", type=float, default=MAX_ROTATION_DEG, show_default=True, help="Degrees.")
+@click.option("--gaze-offset", type=float, default=GAZE_OFFSET, show_default=True,
+              help="Spread of the second camera's looked-at point, as a fraction of the distance (larger: "
+                   "the common structure moves further across the image).")
+@click.option("--repeated", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
+              help="Probability that a surface carries a repeated pattern (facade windows, tiles).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@user_errors
+def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, textures: str | None,
+              procedural: bool, shard_size: int, width: int, height: int, baseline: tuple[float, float],
+              max_rotation: float, gaze_offset: float, repeated: float, quiet: bool) -> None:
+    """Render NUM synthetic pairs (seeds START on) into the cache folder OUT.
+
+    A rerun resumes: shards that exist are kept. The same seeds and textures give the same
+    pairs, whatever --workers is.
+    """
+    from .. import ImpError
+    from ..datasets.cache import build_cache
+    from ..datasets.synthetic import CameraRange
+
+    folder = texture_folder(textures, procedural)
+    try:
+        cameras = CameraRange(tuple(baseline), max_rotation, gaze_offset)
+    except ValueError as exc:
+        raise ImpError(str(exc)) from None
+    with progress_bar(f"building {Path(out).name}", quiet) as update:
+        try:
+            paths = build_cache(out, start, num, workers=workers, max_keypoints=max_keypoints, texture_dir=folder,
+                                shard_size=shard_size, progress=False, size=(width, height), cameras=cameras,
+                                repeated=repeated, on_progress=update)
+        except ValueError as exc:  # a folder built with other settings
+            raise ImpError(str(exc)) from None
+    click.echo(f"{len(paths)} shards in {out}", err=True)
+
+
+@data.command("scenes")
+@click.argument("source", type=click.Path(exists=True))
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--root", type=click.Path(file_okay=False), default=None,
+              help="MegaDepth root the scene_info paths are relative to (default: the .npz file's folder).")
+@click.option("--min-overlap", type=click.FloatRange(0.0, 1.0), default=0.1, show_default=True)
+@click.option("--max-overlap", type=click.FloatRange(0.0, 1.0), default=0.7, show_default=True)
+@click.option("--features", type=click.Choice(EXTRACTORS), default="rootsift", show_default=True,
+              help="Local features stored in the cache.")
+@click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Your superpoint_v1.pth, for --features superpoint.")
+@click.option("--max-keypoints", type=click.IntRange(1, 32767), default=1024, show_default=True)
+@click.option("--resize", type=click.IntRange(min=0), default=640, show_default=True,
+              help="Long side for extraction, in pixels; 0 keeps the full size.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@user_errors
+def scenes(source: str, out: str, root: str | None, min_overlap: float, max_overlap: float, features: str,
+           feature_weights: str | None, max_keypoints: int, resize: int, quiet: bool) -> None:
+    """Build a training cache from real images with depth and poses: a scene folder, or a
+    MegaDepth scene_info .npz (module impcli.datasets.scenes describes both layouts)."""
+    from .. import ImpError
+    from ..datasets.scenes import build_scene_cache, read_scene_folder, read_scene_info
+
+    path = Path(source)
+    if path.is_dir():
+        pairs = read_scene_folder(path)
+    else:
+        pairs = read_scene_info(path, root or path.parent, min_overlap, max_overlap)
+    if not pairs:
+        raise ImpError(f"no pairs in {path}")
+    with progress_bar(f"building {Path(out).name}", quiet) as update:
+        paths = build_scene_cache(out, pairs, features, max_keypoints, resize or None,
+                                  feature_weights=feature_weights, progress=False, on_progress=update)
+    click.echo(f"{len(paths)} shards in {out}", err=True)
