@@ -305,3 +305,24 @@ def test_equal_to_the_reference_implementation(run: str) -> None:
     cosine = np.sum(ours.descriptors[index[kept]] * descriptors[twin[described]], axis=1)
     cosine /= np.linalg.norm(descriptors[twin[described]], axis=1)
     assert len(kept) > 0.99 * len(described) and cosine.min() > 0.9999
+
+
+def test_info_reports_where_the_aliked_weights_are(random_aliked: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   no_installed_weights: None) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    def info() -> dict:
+        result = CliRunner().invoke(cli, ["info", "--json"])
+        assert result.exit_code == 0, result.output
+        return json.loads(result.stdout)
+
+    assert info()["weights"]["aliked"] == "not found"
+    monkeypatch.setenv(ENV_VAR, str(random_aliked))
+    report = info()
+    assert report["weights"]["aliked"] == str(random_aliked.resolve())
+    assert report["environment"][ENV_VAR] == str(random_aliked)
+    assert "matcher (aliked)" in report["weights"], "a matcher line for every registered feature type"
