@@ -117,3 +117,17 @@ def test_pairs_from_python_are_checked_and_deduplicated():
     assert [e.names for e in entries] == [("a.jpg", "b.jpg"), ("b.jpg", "a.jpg")]
     with pytest.raises(ImpError, match="pair 2: expected"):
         as_entries([("a.jpg", "b.jpg"), ("a.jpg",)])
+
+
+def test_the_output_lock_is_reentrant_in_one_process_and_names_its_holder(tmp_path, scene, matcher):
+    import os
+
+    from impcli.batch import output_lock
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with output_lock(out):
+        assert (out / ".lock").read_text().strip() == str(os.getpid())
+        extract(scene, ["herzjesu_0.jpg"], out, matcher)  # takes the same lock again
+    with output_lock(out):  # released: it can be taken again
+        pass

@@ -37,14 +37,16 @@ def run(args: list, **kwargs):
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory, herzjesu) -> Path:
-    """Images: the Herz-Jesu pair, a mirrored copy in a subfolder, and a corrupt file."""
-    from PIL import Image
+    """Images: the Herz-Jesu pair, a copy of the first view in a subfolder, and a corrupt file.
 
+    (herzjesu_1, sub/c.jpg) is a real two-view pair; a mirrored copy (as this was) has no
+    epipolar geometry and is flagged degenerate, without F.
+    """
     folder = tmp_path_factory.mktemp("scene")
     for path in herzjesu:
         shutil.copy(path, folder / path.name)
     (folder / "sub").mkdir()
-    Image.open(herzjesu[1]).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(folder / "sub" / "c.jpg")
+    shutil.copy(herzjesu[0], folder / "sub" / "c.jpg")
     (folder / "corrupt.jpg").write_bytes(b"\xff\xd8 not really a jpeg" * 50)
     return folder
 
@@ -252,3 +254,127 @@ def test_one_parser_for_batch_and_eval(tmp_path):
     path.write_text(" ".join(fields[:2] + ["0.5", "0"] + fields[4:]) + "\n")
     with pytest.raises(ImpError, match="rot0 must be an integer"):
         read_pairs(path)
+
+
+# --- names that do not fit a file system, names outside --images, two runs at once -------------
+
+# Two 16-character Japanese names: 144 bytes each once escaped, too long together for one file name.
+JAPANESE = ("東京駅丸の内駅舎の夜景写真その一", "東京駅丸の内駅舎の夜景写真その二")
+
+
+def _named_scene(folder: Path, herzjesu, names) -> Path:
+    for source, name in zip(herzjesu, names):
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(source, folder / name)
+    return folder
+
+
+def test_pair_file_names_fit_every_file_system():
+    assert [len(name) for name in JAPANESE] == [16, 16]
+    assert pair_filename("a.jpg", "sub/b.jpg") == "a.jpg+sub%2Fb.jpg.json"  # short names are kept as they were
+    long0, long1 = "d" * 150 + "/x.jpg", "e" * 150 + ".jpg"
+    for names in [JAPANESE, (long0, long1), ("CON.jpg", "b.jpg"), ("nul", "b.jpg")]:
+        name = pair_filename(*names)
+        assert len(name.encode("utf-8")) <= 200 and name.endswith(".json")
+        assert set(name) <= set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-~%+=")
+        assert name == pair_filename(*names)  # stable between runs
+        assert not name.split(".")[0].split("+")[0].upper() in {"CON", "NUL"}
+    assert pair_filename(long0, long1) != pair_filename(long0, long1 + "x")  # the hash tells them apart
+    assert pair_filename(*JAPANESE) != pair_filename(*JAPANESE[::-1])
+
+
+@pytest.mark.parametrize("names", [JAPANESE, ("d" * 120 + "/" + "f" * 120 + ".jpg", "e" * 240 + ".jpg")],
+                         ids=["japanese", "long"])
+def test_long_or_non_ascii_names_run_and_resume(names, tmp_path, herzjesu, random_weights):
+    images = _named_scene(tmp_path / "images", herzjesu, names)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n{names[1]} {names[0]}\n", encoding="utf-8")
+    out, json_dir = tmp_path / "out", tmp_path / "json"
+    args = ["batch", pairs, "--images", images, "--out", out, "--json-dir", json_dir, "--weights", random_weights,
+            *FAST_OPTIONS, *ALL_MUTUAL]
+    result = run(args)
+    assert result.exit_code == 0, result.output
+    assert "pairs:  2 (2 matched, 0 already done, 0 failed)" in result.stdout
+    files = sorted(json_dir.iterdir())
+    assert len(files) == 2 and all(len(p.name.encode()) <= 200 for p in files)
+    data = json.loads((json_dir / pair_filename(*names)).read_text(encoding="utf-8"))
+    assert [image["name"] for image in data["images"]] == list(names)  # the full names are inside
+    written = {p.name: p.stat().st_mtime_ns for p in files}
+
+    again = run(args)
+    assert again.exit_code == 0 and "pairs:  2 (0 matched, 2 already done, 0 failed)" in again.stdout
+    assert {p.name: p.stat().st_mtime_ns for p in json_dir.iterdir()} == written
+
+
+def test_a_pair_whose_output_cannot_be_written_is_a_failure_and_the_batch_goes_on(tmp_path, scene, random_weights):
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("herzjesu_0.jpg herzjesu_1.jpg\nherzjesu_1.jpg sub/c.jpg\n")
+    json_dir = tmp_path / "json"
+    (json_dir / pair_filename("herzjesu_0.jpg", "herzjesu_1.jpg")).mkdir(parents=True)  # blocks the JSON file
+    args = ["batch", pairs, "--images", scene, "--out", tmp_path / "out", "--json-dir", json_dir,
+            "--weights", random_weights, *FAST_OPTIONS, *ALL_MUTUAL]
+    result = run(args)
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "1 of 2 pairs failed" in result.stderr
+    (line,) = (tmp_path / "out" / "failures.txt").read_text().splitlines()
+    assert line.startswith("herzjesu_0.jpg herzjesu_1.jpg  # ") and "directory" in line.lower()
+    assert (json_dir / pair_filename("herzjesu_1.jpg", "sub/c.jpg")).is_file()  # the next pair ran
+
+    (json_dir / pair_filename("herzjesu_0.jpg", "herzjesu_1.jpg")).rmdir()
+    again = run(args)
+    assert again.exit_code == 0, again.output  # the rerun writes the missing JSON from the stores
+    assert (json_dir / pair_filename("herzjesu_0.jpg", "herzjesu_1.jpg")).is_file()
+
+
+def test_names_outside_the_image_folder_are_refused_with_their_own_reason(tmp_path, herzjesu, random_weights):
+    images = _named_scene(tmp_path / "images", herzjesu, ["a.jpg", "b.jpg"])
+    secret = tmp_path / "secret.jpg"
+    shutil.copy(herzjesu[0], secret)  # a readable image, outside the folder
+    (images / "link.jpg").symlink_to(secret)
+    (images / "corrupt.jpg").write_bytes(b"not an image" * 20)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("\n".join([
+        "a.jpg ../secret.jpg", f"{secret} a.jpg", "link.jpg a.jpg", "a.jpg missing.jpg", "corrupt.jpg a.jpg",
+        "a.jpg b.jpg",
+    ]) + "\n")
+    out = tmp_path / "out"
+    result = run(["batch", pairs, "--images", images, "--out", out, "--weights", random_weights,
+                  *FAST_OPTIONS, *ALL_MUTUAL])
+    assert result.exit_code == 2 and "5 of 6 pairs failed" in result.stderr
+    reasons = [line.split("  # ", 1)[1] for line in (out / "failures.txt").read_text().splitlines()]
+    assert [r.startswith("outside the image folder") for r in reasons] == [True, True, True, False, False]
+    assert "absolute" in reasons[1] and "links to" in reasons[2]
+    assert "not found" in reasons[3] and "corrupt" in reasons[4]
+    with h5py.File(out / "features.h5", "r") as f:
+        assert sorted(str(g.attrs["name"]) for g in f.values()) == ["a.jpg", "b.jpg"]  # nothing outside was read
+
+
+HOLD_LOCK = """
+import sys, time
+from impcli.batch import output_lock
+with output_lock(sys.argv[1]):
+    print("held", flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_second_batch_on_the_same_output_folder_exits_naming_the_first(tmp_path, scene, random_weights):
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        pairs = tmp_path / "pairs.txt"
+        pairs.write_text("herzjesu_0.jpg herzjesu_1.jpg\n")
+        (out / "failures.txt").write_text("the first run's log\n")
+        args = ["batch", pairs, "--images", scene, "--out", out, "--weights", random_weights, *FAST_OPTIONS]
+        result = run(args)
+        assert result.exit_code == 1 and "Traceback" not in result.output
+        assert result.stderr.startswith("Error: ") and f"process {holder.pid}" in result.stderr
+        assert (out / "failures.txt").read_text() == "the first run's log\n"  # left alone
+        assert not (out / "matches.h5").exists()
+    finally:
+        holder.kill()  # SIGKILL: the kernel drops the lock with the process
+        holder.wait(timeout=30)
+    result = run(args)
+    assert result.exit_code == 0, result.output

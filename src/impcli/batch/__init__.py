@@ -9,13 +9,15 @@
 
 `run_batch` does both as `imp batch` does, `export_colmap` writes a COLMAP database from the
 results. Modules: `pairs` (which pairs and images, and their file names), `stores` (the HDF5
-files), `runner` (the stages and the failure log), `colmap` (the export).
+files, read and written one image or pair at a time), `runner` (the stages and the failure
+log), `lock` (one run per output folder), `colmap` (the export).
 """
 
 from __future__ import annotations
 
 from .colmap import export_colmap
-from .pairs import as_entries, image_names, pair_filename
+from .lock import output_lock
+from .pairs import as_entries, image_names, image_path, pair_filename
 from .runner import (
     FAILURES_FILE,
     FEATURES_FILE,
@@ -32,6 +34,6 @@ from .stores import FeatureStore, MatchStore
 
 __all__ = [
     "FAILURES_FILE", "FEATURES_FILE", "MATCHES_FILE", "BatchCounts", "FailureLog", "FeatureStore", "MatchStore",
-    "NoProgress", "Progress", "as_entries", "export_colmap", "extract", "image_names", "match", "pair_filename",
-    "run_batch",
+    "NoProgress", "Progress", "as_entries", "export_colmap", "extract", "image_names", "image_path", "match",
+    "output_lock", "pair_filename", "run_batch",
 ]

@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union
 from .. import ImpError
 from ..io.pairs import PairEntry
 from ..io.results import write_json_atomic
-from .pairs import PairsLike, as_entries, image_names, pair_filename
+from .lock import output_lock
+from .pairs import PairsLike, as_entries, image_names, image_path, pair_filename
 from .stores import FeatureStore, MatchStore
 
 if TYPE_CHECKING:
@@ -107,6 +108,8 @@ def failure_reason(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     if isinstance(exc, ImpError):
         return text
+    if isinstance(exc, OSError) and exc.strerror and exc.filename:
+        return f"{exc.strerror}: {exc.filename}"
     # Not a user error: keep the type so that the bug can be reported.
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
@@ -153,7 +156,7 @@ def extract_all(matcher: "Matcher", store: FeatureStore, images: Path, names: Se
     for name in todo:
         progress.update(name)
         try:
-            store.write(name, matcher.extract(images / name))
+            store.write(name, matcher.extract(image_path(images, name)))
         except Exception as exc:  # noqa: BLE001 - one bad image must not stop the batch
             counts.bad_images[name] = failure_reason(exc)
             counts.images_failed += 1
@@ -164,35 +167,36 @@ def extract_all(matcher: "Matcher", store: FeatureStore, images: Path, names: Se
 def match_all(matcher: "Matcher", features: FeatureStore, matches: MatchStore, images: Path,
               entries: Sequence[PairEntry], json_dir: Path | None, failures: FailureLog,
               progress: Progress, counts: BatchCounts) -> None:
-    """Match every pair not yet complete; write each result (and its JSON) as it comes."""
+    """Match every pair not yet complete; write each result (and its JSON) as it comes.
+
+    Whatever goes wrong with one pair, its outputs included (a JSON file that cannot be
+    written, say), goes to the failure log, and the next pair runs.
+    """
     counts.pairs = len(entries)
     progress.start("matching", len(entries))
     for entry in entries:
-        json_path = json_dir / pair_filename(entry.name0, entry.name1) if json_dir else None
         progress.update(f"{entry.name0} {entry.name1}")
-        if matches.is_complete(entry.name0, entry.name1):
-            counts.skipped += 1
-            if json_path is not None and not json_path.exists():
-                write_json_atomic(json_path, pair_json(stored_result(features, matches, entry, images), entry))
-            progress.advance()
-            continue
         try:
-            result = _match_pair(matcher, features, images, entry, counts.bad_images)
+            if _match_one(matcher, features, matches, images, entry, json_dir, counts.bad_images):
+                counts.matched += 1
+            else:
+                counts.skipped += 1
         except Exception as exc:  # noqa: BLE001 - record, go on with the next pair
             failures.add(entry, failure_reason(exc))
             counts.failed += 1
-            progress.advance()
-            continue
-        matches.write(entry.name0, entry.name1, result, entry.K0, entry.K1)
-        if json_path is not None:
-            write_json_atomic(json_path, pair_json(result, entry))
-        counts.matched += 1
         progress.advance()
     progress.update("")
 
 
-def _match_pair(matcher: "Matcher", features: FeatureStore, images: Path, entry: PairEntry,
-                bad_images: Mapping[str, str]) -> "MatchResult":
+def _match_one(matcher: "Matcher", features: FeatureStore, matches: MatchStore, images: Path,
+               entry: PairEntry, json_dir: Path | None, bad_images: Mapping[str, str]) -> bool:
+    """Match one pair and write its outputs; False when it was already done (then only a
+    missing JSON is written)."""
+    json_path = json_dir / pair_filename(entry.name0, entry.name1) if json_dir else None
+    if matches.is_complete(entry.name0, entry.name1):
+        if json_path is not None and not json_path.exists():
+            write_json_atomic(json_path, pair_json(stored_result(features, matches, entry, images), entry))
+        return False
     if entry.name0 == entry.name1:
         raise ImpError("an image paired with itself")
     for name in entry.names:
@@ -201,7 +205,10 @@ def _match_pair(matcher: "Matcher", features: FeatureStore, images: Path, entry:
     result = matcher.match_features(features.read(entry.name0), features.read(entry.name1), entry.K0, entry.K1)
     result.paths = (str(images / entry.name0), str(images / entry.name1))
     result.timing["total_s"] = result.timing.get("match_s", 0.0)
-    return result
+    matches.write(entry.name0, entry.name1, result, entry.K0, entry.K1)
+    if json_path is not None:
+        write_json_atomic(json_path, pair_json(result, entry))
+    return True
 
 
 def stored_result(features: FeatureStore, matches: MatchStore, entry: PairEntry, images: Path) -> "MatchResult":
@@ -220,8 +227,10 @@ def stored_result(features: FeatureStore, matches: MatchStore, entry: PairEntry,
 
 
 def pair_json(result: "MatchResult", entry: PairEntry) -> dict[str, Any]:
-    """The JSON of one pair: the result, the intrinsics and the pose given."""
+    """The JSON of one pair: the result, the image names, the intrinsics and pose given."""
     data = result.to_dict()
+    for image, name in zip(data["images"], entry.names):
+        image["name"] = name  # the file name of the JSON may be shortened; this never is
     data.update({key: None if value is None else value.tolist()
                  for key, value in (("K0", entry.K0), ("K1", entry.K1), ("T_0to1", entry.T_0to1))})
     return data
@@ -264,8 +273,9 @@ def extract(images: str | os.PathLike[str], names_or_pairs: PairsLike | Sequence
     matcher = as_matcher(matcher)
     image_folder, folder = _image_folder(images), _folder(out)
     counts = counts if counts is not None else BatchCounts()
-    store = FeatureStore(folder / FEATURES_FILE, feature_settings(matcher))
-    extract_all(matcher, store, image_folder, _names(names_or_pairs), progress or NoProgress(), counts)
+    with output_lock(folder):
+        store = FeatureStore(folder / FEATURES_FILE, feature_settings(matcher))
+        extract_all(matcher, store, image_folder, _names(names_or_pairs), progress or NoProgress(), counts)
     return store.path
 
 
@@ -286,10 +296,11 @@ def match(pairs: PairsLike, features: str | os.PathLike[str], out: str | os.Path
                        f"the matcher is for {matcher.options.features}")
     entries, folder = as_entries(pairs), _folder(out)
     counts = counts if counts is not None else BatchCounts()
-    store = MatchStore(folder / MATCHES_FILE, match_settings(matcher))
-    failures = FailureLog(folder / FAILURES_FILE)
-    match_all(matcher, feature_store, store, Path(images), entries, _folder(json_dir) if json_dir else None,
-              failures, progress or NoProgress(), counts)
+    with output_lock(folder):
+        store = MatchStore(folder / MATCHES_FILE, match_settings(matcher))
+        failures = FailureLog(folder / FAILURES_FILE)
+        match_all(matcher, feature_store, store, Path(images), entries, _folder(json_dir) if json_dir else None,
+                  failures, progress or NoProgress(), counts)
     return store.path
 
 
@@ -306,9 +317,10 @@ def run_batch(pairs: PairsLike, images: str | os.PathLike[str], out: str | os.Pa
     json_folder = _folder(json_dir) if json_dir else None
     counts = counts if counts is not None else BatchCounts()
     progress = progress or NoProgress()
-    features = FeatureStore(folder / FEATURES_FILE, feature_settings(matcher))
-    matches = MatchStore(folder / MATCHES_FILE, match_settings(matcher))
-    failures = FailureLog(folder / FAILURES_FILE)
-    extract_all(matcher, features, image_folder, image_names(entries), progress, counts)
-    match_all(matcher, features, matches, image_folder, entries, json_folder, failures, progress, counts)
+    with output_lock(folder):
+        features = FeatureStore(folder / FEATURES_FILE, feature_settings(matcher))
+        matches = MatchStore(folder / MATCHES_FILE, match_settings(matcher))
+        failures = FailureLog(folder / FAILURES_FILE)
+        extract_all(matcher, features, image_folder, image_names(entries), progress, counts)
+        match_all(matcher, features, matches, image_folder, entries, json_folder, failures, progress, counts)
     return counts

@@ -48,8 +48,9 @@ Names are relative to --images; '#' starts a comment.
 Writes OUTDIR/features.h5 (per image: keypoints, descriptors, scores) and
 OUTDIR/matches.h5 (per pair 'name0/name1': matches, scores, inliers, F, E, R, t).
 Rerunning the same command skips finished images and pairs. Pairs that fail
-(missing or unreadable image) are listed in OUTDIR/failures.txt with the reason,
-in pairs-file format, and the exit status is 2.
+(missing or unreadable image, a name outside --images) are listed in
+OUTDIR/failures.txt with the reason, in pairs-file format, and the exit status
+is 2. One run at a time per OUTDIR: a second one exits at once, naming the first.
 """
 
 
@@ -119,7 +120,8 @@ def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, 
           quiet: bool, **kwargs: Any) -> None:
     """Match every pair of a pairs file; resumable, with a feature cache."""
     from .. import ImpError
-    from ..batch import FAILURES_FILE, FEATURES_FILE, MATCHES_FILE, BatchCounts, as_entries, export_colmap, run_batch
+    from ..batch import (FAILURES_FILE, FEATURES_FILE, MATCHES_FILE, BatchCounts, as_entries, export_colmap,
+                         output_lock, run_batch)
 
     options = pop_matcher_options(kwargs)
     entries = as_entries(pairs_file)
@@ -138,18 +140,18 @@ def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, 
         Path(json_dir).mkdir(parents=True, exist_ok=True)
     check_output_path(colmap, "--colmap")
 
-    matcher = build_matcher(options)
     counts = BatchCounts()
-    try:
-        with _sigterm_as_interrupt(), _progress(quiet) as bars:
-            run_batch(entries, images, out, matcher, json_dir=json_dir, progress=_RichStages(bars), counts=counts)
-    except KeyboardInterrupt:
-        done = counts.skipped + counts.matched
-        fail(f"interrupted after {done} of {len(entries)} pairs; rerun the same command to resume",
-             EXIT_INTERRUPTED)
-
     features, matches = out / FEATURES_FILE, out / MATCHES_FILE
-    exported = export_colmap(colmap, entries, features, matches) if colmap else None
+    with output_lock(out):  # before loading the model: a second run on OUTDIR stops at once
+        matcher = build_matcher(options)
+        try:
+            with _sigterm_as_interrupt(), _progress(quiet) as bars:
+                run_batch(entries, images, out, matcher, json_dir=json_dir, progress=_RichStages(bars), counts=counts)
+        except KeyboardInterrupt:
+            done = counts.skipped + counts.matched
+            fail(f"interrupted after {done} of {len(entries)} pairs; rerun the same command to resume",
+                 EXIT_INTERRUPTED)
+        exported = export_colmap(colmap, entries, features, matches) if colmap else None
     if not quiet:
         _print_summary(counts, (features, matches), colmap, exported)
     if counts.failed:
