@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from impcli import ImpError
 from impcli.cli.main import cli
-from impcli.models.imp import IMP, IMPConfig, load_model, save_model, weights_meta
+from impcli.models.imp import IMP, IMPConfig, load_model, load_weights, save_model
 from impcli.training.average import average_models
 
 
@@ -45,7 +45,7 @@ def test_average_command_writes_a_loadable_file(tmp_path) -> None:
     assert average([str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "soup.pt")]).exit_code == 0
     soup = load_model(tmp_path / "soup.pt")
     assert soup.config == a.config
-    assert len(weights_meta(tmp_path / "soup.pt")["ingredients"]) == 2
+    assert len(load_weights(tmp_path / "soup.pt")[1]["ingredients"]) == 2
     # The same file twice averages to itself.
     assert average([str(tmp_path / "a.pt"), str(tmp_path / "a.pt"), "--out", str(tmp_path / "same.pt")]).exit_code == 0
     same = load_model(tmp_path / "same.pt").state_dict()
@@ -84,7 +84,7 @@ def test_average_reads_each_file_once(tmp_path, monkeypatch) -> None:
     assert sorted(reads) == sorted(str(tmp_path / f"{i}.pt") for i in range(3))
 
 
-def test_weights_meta_of_a_corrupt_file_is_a_clear_error(tmp_path) -> None:
+def test_the_metadata_of_a_corrupt_file_is_a_clear_error(tmp_path) -> None:
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ImpError, match="cannot read matcher weights"):
-        weights_meta(tmp_path / "bad.pt")
+        load_weights(tmp_path / "bad.pt")

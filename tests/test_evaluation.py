@@ -19,7 +19,7 @@ from impcli import ImpError
 from impcli.cli.eval import eval_command
 from impcli.evaluation.evaluate import evaluate
 from impcli.evaluation.methods import build_methods, parse_method, parse_methods
-from impcli.evaluation.pairs import HomographyPair, PosePair, parse_pair, read_pairs
+from impcli.evaluation.pairs import HomographyPair, PosePair, read_pairs
 from impcli.evaluation.report import report_to_dict, set_table, write_json
 from impcli.geometry.metrics import pose_auc
 from impcli.models.imp import IMP, IMPConfig, load_model, save_model
@@ -152,7 +152,13 @@ def test_malformed_line_names_file_and_line(tmp_path, line, message):
     assert f"{path}:2" in str(excinfo.value)
 
 
-def test_pose_line_checks():
+def test_pose_line_checks(tmp_path):
+    def parse_pair(line: str, where: str):
+        """The one pair of a pairs file holding `line`, named so that errors start with `where` (f:1)."""
+        path = tmp_path / where.split(":")[0]
+        path.write_text(line + "\n")
+        return read_pairs(path).pairs[0]
+
     pair = _gt_pair()
     good = _pose_line("a", "b", pair.K0, pair.K1, pair.T_0to1).split()
     assert isinstance(parse_pair(" ".join(good), "f:1"), PosePair)

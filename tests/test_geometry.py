@@ -22,7 +22,6 @@ from impcli.geometry.epipolar import (
     sampson_distance_matrix_torch,
     sampson_distance_torch,
     skew,
-    skew_torch,
     symmetric_epipolar_distance,
     weighted_eight_point,
 )
@@ -87,6 +86,14 @@ def F_rectified() -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # Building blocks
 # --------------------------------------------------------------------------------------
+
+
+def skew_torch(v: torch.Tensor) -> torch.Tensor:
+    """Batched [v]x for v of shape (..., 3): the torch twin of skew, checked against it here."""
+    zero = torch.zeros_like(v[..., 0])
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    rows = [torch.stack([zero, -z, y], dim=-1), torch.stack([z, zero, -x], dim=-1), torch.stack([-y, x, zero], dim=-1)]
+    return torch.stack(rows, dim=-2)
 
 
 def test_skew_is_the_cross_product():

@@ -19,7 +19,7 @@ from typing import Union
 import numpy as np
 
 from .. import ImpError
-from ..io.pairs import PairEntry, parse_pair_line
+from ..io.pairs import PairEntry
 from ..io.pairs import read_pairs as read_entries
 
 POSE = "pose"
@@ -84,14 +84,6 @@ def _with_ground_truth(entry: PairEntry, where: str) -> Pair:
     if entry.H is not None:
         return HomographyPair(entry.name0, entry.name1, entry.H, line=entry.line)
     raise ImpError(f"{where}: no ground truth on this line (an image pair only)")
-
-
-def parse_pair(line: str, where: str, line_number: int = 0) -> Pair:
-    """One pair from one line of text; `where` (e.g. "pairs.txt:3") prefixes errors."""
-    entry = parse_pair_line(line, where, line_number)
-    if entry is None:
-        raise ImpError(f"{where}: empty line")
-    return _with_ground_truth(entry, where)
 
 
 def read_pairs(path: Union[str, os.PathLike]) -> PairsFile:

@@ -59,18 +59,6 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def skew_torch(v: torch.Tensor) -> torch.Tensor:
-    """Batched [v]x for ``v`` of shape (..., 3); differentiable."""
-    zero = torch.zeros_like(v[..., 0])
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    rows = [
-        torch.stack([zero, -z, y], dim=-1),
-        torch.stack([z, zero, -x], dim=-1),
-        torch.stack([-y, x, zero], dim=-1),
-    ]
-    return torch.stack(rows, dim=-2)
-
-
 def to_homogeneous(x: np.ndarray) -> np.ndarray:
     """(N, 2) -> (N, 3) by appending ones."""
     x = np.asarray(x, dtype=np.float64)

@@ -288,8 +288,3 @@ def load_weights(path: str | Path, device: str | torch.device = "cpu") -> tuple[
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> IMP:
     """The network of a weights file (``load_weights`` without the metadata)."""
     return load_weights(path, device)[0]
-
-
-def weights_meta(path: str | Path) -> dict[str, Any]:
-    """The metadata stored with a weights file (empty when there is none)."""
-    return load_weights(path)[1]
