@@ -26,7 +26,13 @@ from .common import matcher_options
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write summaries and per-pair records here.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--sfm", is_flag=True, help="The folders are SfM scenes (images/, cameras.txt): reconstruct each "
+              "(methods imp, eimp, colmap; default all three) and score the cameras.")
+@click.option("--sfm-out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="With --sfm: keep the models under this folder (scene/method); a rerun reuses its matches.")
+@click.pass_context
 def eval_command(
+    ctx: click.Context,
     set_dirs: tuple[Path, ...],
     methods: str,
     features: str,
@@ -36,6 +42,8 @@ def eval_command(
     weights: str | None,
     json_path: Path | None,
     quiet: bool,
+    sfm: bool,
+    sfm_out: Path | None,
 ) -> None:
     """Evaluate matchers on SETDIR folders, each holding images and a pairs.txt with ground truth.
 
@@ -50,6 +58,14 @@ def eval_command(
 
     # Piped output (logs, CI) would otherwise be cut at 80 columns.
     console = Console() if sys.stdout.isatty() else Console(width=160)
+    if sfm:
+        from .eval_sfm import run_sfm
+
+        default_methods = ctx.get_parameter_source("methods") == click.core.ParameterSource.DEFAULT
+        matcher = dict(features=features, max_keypoints=max_keypoints, resize=resize or None, device=device,
+                       weights=weights)
+        run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, json_path, console, quiet)
+        return
     options = dict(methods=methods, features=features, max_keypoints=max_keypoints, resize=resize or None,
                    device=device, weights=weights)
     try:

@@ -18,6 +18,7 @@ from .data import data
 from .eval import eval_command
 from .info import info
 from .match import match
+from .reconstruct import reconstruct_command
 from .train import train_command
 from .validate import validate_command
 from .viz import viz
@@ -32,7 +33,9 @@ Examples:
   imp viz res.json --iterations                  plot inliers and the per-block trace
   imp batch pairs.txt --images DIR --out OUT     many pairs, cached, resumable
   imp batch pairs.txt --images DIR --out OUT --colmap OUT/database.db
+  imp reconstruct PHOTOS --out DIR               cameras and 3D points (pycolmap)
   imp eval SETDIR                                accuracy on pairs with ground truth
+  imp eval --sfm SCENE                           reconstructions against true cameras
   imp compare eval.json --set S --methods A,B    is the AUC gap real? (paired bootstrap)
   imp data synthetic CACHE --textures PHOTOS     build a training cache of synthetic pairs
   imp train --data CACHE --out RUN --generate N  train the matcher on synthetic scenes
@@ -54,6 +57,7 @@ def cli() -> None:
 
 cli.add_command(match)
 cli.add_command(batch)
+cli.add_command(reconstruct_command)
 cli.add_command(viz)
 cli.add_command(eval_command)
 cli.add_command(compare_command)

@@ -88,21 +88,27 @@ def _depth_path(folder: Path, name: str) -> Path:
     raise ImpError(f"no depth map for {name} in {folder / 'depths'} (expected {stem}.npy or {stem}.h5)")
 
 
-def read_scene_folder(folder: PathLike) -> list[ScenePair]:
-    """The pairs of a scene folder (layout in the module docstring)."""
-    folder = Path(folder)
-    views: dict[str, View] = {}
-    for i, row in _rows(folder / "cameras.txt"):
+def read_cameras(path: PathLike) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """cameras.txt as {name: (K, R, t)}, world-to-camera (layout in the module docstring)."""
+    path = Path(path)
+    cameras: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for i, row in _rows(path):
         if len(row) != 17:
-            raise ImpError(f"{folder / 'cameras.txt'} line {i}: expected a name and 16 numbers, got {len(row)} fields")
+            raise ImpError(f"{path} line {i}: expected a name and 16 numbers, got {len(row)} fields")
         try:
             fx, fy, cx, cy, *rt = map(float, row[1:])
         except ValueError:
-            raise ImpError(f"{folder / 'cameras.txt'} line {i}: not a number") from None
-        name = row[0]
-        views[name] = View(folder / "images" / name, _depth_path(folder, name),
-                           np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
+            raise ImpError(f"{path} line {i}: not a number") from None
+        cameras[row[0]] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
                            np.array(rt[:9]).reshape(3, 3), np.array(rt[9:]))
+    return cameras
+
+
+def read_scene_folder(folder: PathLike) -> list[ScenePair]:
+    """The pairs of a scene folder (layout in the module docstring)."""
+    folder = Path(folder)
+    views = {name: View(folder / "images" / name, _depth_path(folder, name), K, R, t)
+             for name, (K, R, t) in read_cameras(folder / "cameras.txt").items()}
     pairs = []
     for entry in read_pairs(_require(folder / "pairs.txt")):
         missing = [n for n in entry.names if n not in views]

@@ -1,0 +1,185 @@
+"""`reconstruct`: a folder of photos -> COLMAP model, through the batch engine and pycolmap.
+
+Stages, each timed and reported to a `Progress` (the batch engine's protocol):
+
+1. features of every image (batch engine: cached in OUT/features.h5, resumable);
+2. pairs (exhaustive, sequential, retrieval on the cached features, or a file) -> OUT/pairs.txt;
+3. matching with IMP / EIMP and two-view geometry (OUT/matches.h5, resumable);
+4. the COLMAP database OUT/database.db (batch export) with the cameras assigned here;
+5. mapping (:func:`.mapping.map_database`) -> OUT/model, OUT/model-text;
+
+and OUT/summary.json. A rerun after an interrupt skips the images and pairs already done;
+the database and the model are rebuilt (seconds, against minutes of matching).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import ImpError
+from ..batch import (FEATURES_FILE, MATCHES_FILE, BatchCounts, FeatureStore, MatchStore, NoProgress, Progress,
+                     export_colmap, extract, match)
+from ..batch.runner import MatcherLike, as_matcher
+from ..io.pairs import PairEntry
+from ..io.results import write_json_atomic
+from .cameras import CameraPrior, assign_cameras, camera_priors, shares_camera
+from .mapping import MapperOptions, MappingResult, import_pycolmap, map_database
+from .pairs import Pair, PairsSpec, list_images, make_pairs, parse_pairs_spec
+
+DATABASE_FILE, PAIRS_FILE, SUMMARY_FILE = "database.db", "pairs.txt", "summary.json"
+
+
+@dataclass(frozen=True)
+class CameraOptions:
+    """Where intrinsics come from (see :mod:`.cameras`) and how cameras are shared.
+
+    `refine` None: refine intrinsics unless every image's are known.
+    """
+
+    mode: str = "auto"
+    K: np.ndarray | None = None
+    known: Mapping[str, np.ndarray] | None = None
+    use_exif: bool = True
+    refine: bool | None = None
+
+
+@dataclass
+class ReconstructionRun:
+    """What `reconstruct` did: the model, the pairs, the failures, the time of each stage."""
+
+    mapping: MappingResult
+    pairs: list[Pair]
+    cameras: int
+    failed_images: dict[str, str]
+    failed_pairs: int
+    stage_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def total_s(self) -> float:
+        return float(sum(self.stage_s.values()))
+
+    def to_dict(self) -> dict[str, Any]:
+        data = self.mapping.to_dict()
+        data.update({"pairs": len(self.pairs), "cameras": self.cameras, "failed_images": self.failed_images,
+                     "failed_pairs": self.failed_pairs, "time_s": {**self.stage_s, "total": self.total_s}})
+        return data
+
+
+class _Clock:
+    """Times stages into a dict."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    def stage(self, name: str, start: float) -> None:
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - start
+
+
+def _entries(pairs: list[Pair], priors: Mapping[str, CameraPrior]) -> list[PairEntry]:
+    """Pairs for the batch engine, with K where it is known or from EXIF (so E and R, t are
+    estimated); both or neither, as the matcher needs."""
+    entries = []
+    for number, (name0, name1) in enumerate(pairs, start=1):
+        K0, K1 = priors[name0].K, priors[name1].K
+        if K0 is None or K1 is None:
+            K0 = K1 = None
+        entries.append(PairEntry(name0, name1, number, K0, K1))
+    return entries
+
+
+def _write_pairs(path: Path, pairs: list[Pair]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _one_step(progress: Progress, stage: str, note: str) -> None:
+    progress.start(stage, 1)
+    progress.update(note)
+
+
+def _done(progress: Progress) -> None:
+    progress.advance()
+    progress.update("")
+
+
+def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], matcher: MatcherLike = None, *,
+                pairs: str | PairsSpec = "exhaustive", cameras: CameraOptions = CameraOptions(),
+                mapper: MapperOptions = MapperOptions(), progress: Progress | None = None) -> ReconstructionRun:
+    """Reconstruct the images under `images` into OUT; see the module docstring for the stages.
+
+    `matcher` is a Matcher, MatcherOptions or keyword arguments for one (IMP or EIMP).
+    Images that fail to load or register are listed, not fatal; no model is an ImpError.
+    """
+    import_pycolmap()  # before any matching: the last stage needs it
+    progress = progress or NoProgress()
+    spec = parse_pairs_spec(pairs) if isinstance(pairs, str) else pairs
+    folder, out = Path(images), Path(out)
+    names = list_images(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    clock = _Clock()
+    priors = camera_priors(folder, names, K=cameras.K, known=cameras.known, use_exif=cameras.use_exif)
+    shared = shares_camera(cameras.mode, priors)
+    matcher = as_matcher(matcher)
+    counts = BatchCounts()
+
+    start = time.perf_counter()
+    features = extract(folder, names, out, matcher, progress=progress, counts=counts)
+    clock.stage("features", start)
+    usable = [name for name in names if name not in counts.bad_images]
+
+    start = time.perf_counter()
+    _one_step(progress, "pairs", str(spec))
+    descriptors = None
+    if spec.needs_features:
+        store = FeatureStore.open(features)
+        descriptors = {name: store.read(name).descriptors for name in usable}
+    chosen = make_pairs(spec, usable, descriptors)
+    if not chosen:
+        raise ImpError(f"no pairs to match among {len(usable)} usable images ({spec})")
+    _write_pairs(out / PAIRS_FILE, chosen)
+    _done(progress)
+    clock.stage("pairs", start)
+
+    start = time.perf_counter()
+    entries = _entries(chosen, priors)
+    matches = match(entries, features, out, matcher, images=folder, progress=progress, counts=counts)
+    clock.stage("matching", start)
+
+    start = time.perf_counter()
+    _one_step(progress, "database", DATABASE_FILE)
+    database = out / DATABASE_FILE
+    export_colmap(database, entries, features, matches)
+    written = assign_cameras(database, priors, shared)
+    _done(progress)
+    clock.stage("database", start)
+
+    refine = cameras.refine if cameras.refine is not None else not all(p.fixed for p in priors.values())
+    _one_step(progress, "mapping", mapper.mapper)
+    result = map_database(database, folder, out, MapperOptions(**{**mapper.__dict__, "refine_intrinsics": refine}))
+    _done(progress)
+    clock.times["mapping"] = result.time_s
+    # Images the export left out (every pair failed) are unregistered too.
+    result.unregistered = [name for name in names if name not in result.poses]
+    result.images = len(names)
+
+    run = ReconstructionRun(result, chosen, written, dict(counts.bad_images), counts.failed, clock.times)
+    write_json_atomic(out / SUMMARY_FILE, run.to_dict())
+    return run
+
+
+def verified_inliers(matches: str | os.PathLike[str]) -> dict[Pair, int]:
+    """The inlier count of every complete pair of a matches.h5 (for retrieval recall)."""
+    store = MatchStore.open(matches)
+    return {(a, b): int(np.count_nonzero(store.read(a, b)["inliers"])) for a, b in store.pairs()}
+
+
+__all__ = ["CameraOptions", "DATABASE_FILE", "FEATURES_FILE", "MATCHES_FILE", "PAIRS_FILE", "SUMMARY_FILE",
+           "ReconstructionRun", "reconstruct", "verified_inliers"]

@@ -1,0 +1,172 @@
+"""Reconstruction end to end on five 480 px views of fountain-P11, and its failure modes.
+
+Needs pycolmap (the [colmap] extra); skipped with the reason when it is missing. The
+reconstruction runs once per module (about 10 s on one core) and the tests read its outputs.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from impcli import ImpError
+from impcli.cli.main import cli
+from impcli.datasets.scenes import read_cameras
+from impcli.reconstruction import CameraOptions, MapperOptions, map_database, reconstruct, score_reconstruction
+from impcli.reconstruction.cameras import CameraPrior, assign_cameras, camera_priors, shares_camera
+from impcli.reconstruction.evaluate import evaluate_sfm, read_truth
+from impcli.reconstruction.mapping import import_pycolmap
+
+pycolmap = pytest.importorskip("pycolmap", reason='reconstruction needs pycolmap: pip install -e ".[colmap]"')
+
+SCENE = Path(__file__).parent / "data" / "sfm_fountain"
+MATCHER = {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1}
+
+
+class Stages:
+    """A Progress that records each stage and its number of items."""
+
+    def __init__(self) -> None:
+        self.stages: list[tuple[str, int]] = []
+
+    def start(self, stage: str, total: int) -> None:
+        self.stages.append((stage, total))
+
+    def update(self, note: str) -> None:
+        pass
+
+    def advance(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """Our pipeline on the scene with its true intrinsics, one shared camera."""
+    out = tmp_path_factory.mktemp("reconstruction")
+    known = {name: K for name, (K, R, t) in read_cameras(SCENE / "cameras.txt").items()}
+    stages = Stages()
+    result = reconstruct(SCENE / "images", out, MATCHER, cameras=CameraOptions(known=known),
+                         mapper=MapperOptions(threads=1), progress=stages)
+    return out, result, stages
+
+
+def test_every_image_registers_close_to_the_truth(run):
+    out, result, _ = run
+    assert result.mapping.registered == 5 and result.mapping.unregistered == []
+    truth, _ = read_truth(SCENE)
+    score = score_reconstruction(result.mapping.poses, truth)
+    assert score.auc[2] > 0.9  # AUC@5 deg: the true cameras are recovered
+    assert score.median_centre_error < 0.05  # metres, on a scene some 10 m across
+
+
+def test_outputs_binary_text_and_summary(run):
+    out, result, stages = run
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (out / "model" / name).is_file()
+    assert "PINHOLE" in (out / "model-text" / "cameras.txt").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["registered"] == 5 and summary["cameras"] == 1 and summary["pairs"] == 10
+    assert summary["points"] == result.mapping.points > 100
+    assert summary["mean_track_length"] > 2 and 0 < summary["mean_reprojection_error_px"] < 2
+    assert set(summary["time_s"]) == {"features", "pairs", "matching", "database", "mapping", "total"}
+    assert [s for s, _ in stages.stages] == ["features", "pairs", "matching", "database", "mapping"]
+    assert len((out / "pairs.txt").read_text().splitlines()) == 10
+
+
+def test_a_rerun_resumes_from_the_cache(run):
+    out, _, _ = run
+    stages = Stages()
+    again = reconstruct(SCENE / "images", out, MATCHER, cameras=CameraOptions(known=_known()),
+                        mapper=MapperOptions(threads=1), progress=stages)
+    assert ("features", 0) in stages.stages  # no image extracted again
+    assert again.mapping.registered == 5
+
+
+def _known() -> dict[str, np.ndarray]:
+    return {name: K for name, (K, R, t) in read_cameras(SCENE / "cameras.txt").items()}
+
+
+def test_per_image_cameras(tmp_path):
+    priors = camera_priors(SCENE / "images", ["0003.jpg", "0004.jpg"])
+    assert all(p.source == "default" and p.size == (480, 320) for p in priors.values())
+    assert shares_camera("auto", priors) and not shares_camera("per-image", priors)
+    database = tmp_path / "database.db"
+    _database_with_images(database, 3)
+    three = {f"{i}.jpg": CameraPrior((64, 48), None, "default") for i in range(3)}
+    assert assign_cameras(database, three, shared=False) == 3
+    assert assign_cameras(database, three, shared=True) == 1
+    db = pycolmap.Database.open(str(database))
+    try:
+        assert db.num_cameras() == 1 and {image.camera_id for image in db.read_all_images()} == {1}
+        assert db.num_frames() == 3 and db.num_keypoints() == 3 * 20  # images keep their keypoints
+    finally:
+        db.close()
+
+
+def _database_with_images(path: Path, count: int) -> None:
+    from impcli.io.colmap import ColmapImage, write_colmap_database
+
+    rng = np.random.default_rng(0)
+    write_colmap_database(path, [ColmapImage(f"{i}.jpg", (64, 48), rng.uniform(0, 48, (20, 2))) for i in range(count)], [])
+
+
+def test_no_reconstruction_is_one_error_with_the_reason(tmp_path):
+    database = tmp_path / "database.db"
+    _database_with_images(database, 3)
+    with pytest.raises(ImpError, match="no reconstruction: no image pair has 15 or more verified matches"):
+        map_database(database, tmp_path, tmp_path / "out")
+
+
+def test_mapper_choice_is_checked():
+    with pytest.raises(ImpError, match="--mapper"):
+        MapperOptions(mapper="hierarchical")
+
+
+def test_missing_pycolmap_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # import pycolmap now raises ImportError
+    with pytest.raises(ImpError, match=r'pip install -e "\.\[colmap\]"'):
+        import_pycolmap()
+
+
+def test_colmap_baseline_row(tmp_path):
+    rows = evaluate_sfm([SCENE], ["colmap"], mapper=MapperOptions(threads=1), out=tmp_path)
+    (row,) = rows
+    assert row.error is None and row.score.registered == 5 and row.score.auc[2] > 0.9
+    assert row.points > 100 and (tmp_path / "sfm_fountain" / "colmap" / "model" / "points3D.bin").is_file()
+
+
+def test_cli_reconstruct_resumes_and_prints_the_summary(run):
+    out, _, _ = run
+    result = CliRunner().invoke(cli, ["reconstruct", str(SCENE / "images"), "--out", str(out), "--cameras",
+                                      str(SCENE / "cameras.txt"), "--mode", "eimp", "--max-keypoints", "512",
+                                      "--resize", "0", "--threads", "1", "--mapper-threads", "1", "-q"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["registered"] == 5 and summary["time_s"]["features"] < 5  # cached: nothing extracted
+
+
+def test_cli_reconstruct_bad_input_is_one_line(tmp_path):
+    result = CliRunner().invoke(cli, ["reconstruct", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 1 and "image folder not found" in result.output
+    result = CliRunner().invoke(cli, ["reconstruct", str(SCENE / "images"), "--out", str(tmp_path / "o"),
+                                      "--pairs", "nearest:3"])
+    assert result.exit_code == 1 and "--pairs nearest:3" in result.output
+
+
+def test_eval_sfm_table(run, tmp_path):
+    # --sfm-out lays models out as scene/method: point it at a copy of the module's run to reuse its matches.
+    import shutil
+
+    out, _, _ = run
+    shutil.copytree(out, tmp_path / "sfm_fountain" / "eimp")
+    result = CliRunner().invoke(cli, ["eval", "--sfm", str(SCENE), "--methods", "eimp", "--max-keypoints", "512",
+                                      "--resize", "0", "--sfm-out", str(tmp_path), "--json", str(tmp_path / "r.json")])
+    assert result.exit_code == 0, result.output
+    assert "5 / 5" in result.output and "AUC @1 / 2 / 5 deg" in result.output
+    (row,) = json.loads((tmp_path / "r.json").read_text())["sfm"]
+    assert row["method"] == "eimp" and row["registered"] == 5 and row["auc"]["5"] > 0.9
