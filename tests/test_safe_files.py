@@ -133,7 +133,7 @@ def test_a_checkpoint_resumes_with_weights_only_and_a_planted_one_is_refused_une
     evil.mkdir()
     torch.save({"model": {}, "optimizer": _Exploit(marker), "step": 0, "rng": {}, "torch_rng": None, "config": {}},
                evil / "checkpoint.pt")
-    with pytest.raises(ImpError, match="not a training checkpoint: .*refused unread"):
+    with pytest.raises(ImpError, match="not a training checkpoint file: it holds objects other than tensors .*refused unread"):
         _trainer(evil, 1)
     assert not marker.exists()
 
@@ -141,5 +141,5 @@ def test_a_checkpoint_resumes_with_weights_only_and_a_planted_one_is_refused_une
     with pytest.raises(ImpError, match="missing key optimizer, step"):
         _trainer(evil, 1)
     (evil / "checkpoint.pt").write_bytes(b"garbage")
-    with pytest.raises(ImpError, match="not a training checkpoint"):
+    with pytest.raises(ImpError, match="not a training checkpoint file: unpickling failed"):
         _trainer(evil, 1)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -221,6 +222,10 @@ def check_output_path(path: str | None, option: str) -> None:
 # --- intrinsics --------------------------------------------------------------------------------
 
 
+#: What a value of numbers for --K0 / --K1 may contain; anything else is taken for a file name.
+_NUMBERS = re.compile(r"[\s,0-9eE.+\-naNifINF]*")
+
+
 def parse_intrinsics(value: str, option: str) -> "np.ndarray":
     """A 3x3 K from "fx,fy,cx,cy", nine numbers, or a text file holding a 3x3 matrix.
 
@@ -238,6 +243,10 @@ def parse_intrinsics(value: str, option: str) -> "np.ndarray":
             raise ImpError(f"{option}: cannot read {value}: {exc}") from None
         # numpy's text format allows '#' comments; keep only the numbers.
         text = " ".join(line.split("#", 1)[0] for line in text.splitlines())
+    if not path.is_file() and not _NUMBERS.fullmatch(value):
+        # Not numbers, so meant as a file name (--K0 calib/K.txt): say what is wrong with it.
+        why = "is a directory" if path.is_dir() else "file not found"
+        raise ImpError(f"{option}: {why}: {value} (give 'fx,fy,cx,cy', nine numbers, or a file with a 3x3 matrix)")
     try:
         return intrinsics_from_string(text)
     except ImpError as exc:

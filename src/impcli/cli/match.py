@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import click
@@ -55,6 +57,31 @@ def _intrinsics(k0: str | None, k1: str | None, focal: float | None) -> tuple[An
     if k0 and k1:
         return parse_intrinsics(k0, "--K0"), parse_intrinsics(k1, "--K1")
     return None, None
+
+
+def _same_file(a: str, b: str) -> bool:
+    """Do two paths name one file (the same resolved path, or a hard / symbolic link to it)?"""
+    if Path(a).expanduser().resolve() == Path(b).expanduser().resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet): not the same file
+        return False
+
+
+def refuse_overwriting_inputs(outputs: dict[str, str | None], inputs: tuple[str, str]) -> None:
+    """ImpError when an output path names an input image (or another output)."""
+    from .. import ImpError
+
+    named = [(option, path) for option, path in outputs.items() if path]
+    for option, path in named:
+        for label, image in zip(("A", "B"), inputs):
+            if _same_file(path, image):
+                raise ImpError(f"{option} {path} is input image {label}; refusing to overwrite it")
+    for i, (option, path) in enumerate(named):
+        for other, other_path in named[i + 1:]:
+            if _same_file(path, other_path):
+                raise ImpError(f"{option} and {other} name the same file {path}; give two files")
 
 
 def run_match(matcher: Any, image0: str, image1: str, K0: Any, K1: Any, focal: float | None,
@@ -157,6 +184,7 @@ def match(image0: str, image1: str, out: str | None, as_json: bool, k0: str | No
     K0, K1 = _intrinsics(k0, k1, focal)
     check_output_path(out, "--out")
     check_output_path(viz, "--viz")
+    refuse_overwriting_inputs({"--out": out, "--viz": viz}, (image0, image1))
     with spinner("Loading the matcher", quiet) as status:
         matcher = build_matcher(options)
         result, K0, K1 = run_match(matcher, image0, image1, K0, K1, focal, status)

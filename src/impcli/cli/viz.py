@@ -143,15 +143,27 @@ def render(result: "MatchResult", out: str | os.PathLike[str], **options: Any) -
 def read_result(path: Path) -> "MatchResult":
     """A MatchResult from a JSON file written by `imp match` or `imp batch --json-dir`."""
     from .. import ImpError
-    from ..pipeline.result import MatchResult
+    from ..pipeline.result import MatchResult, check_result
 
     if not path.is_file():
         raise ImpError(f"result file not found: {path}" if not path.is_dir() else f"not a file: {path}")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-        return _from_dict(MatchResult, data)
-    except (ValueError, KeyError, TypeError, IndexError) as exc:
-        raise ImpError(f"{path} is not an impcli result JSON ({type(exc).__name__}: {exc})") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ImpError(f"{path} is not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ImpError(f"{path} is not an impcli result JSON (it holds a {type(data).__name__}, not an object)")
+    try:
+        result = _from_dict(MatchResult, data)
+    except KeyError as exc:
+        raise ImpError(f"{path} is not an impcli result JSON (missing key {exc})") from None
+    except (ValueError, TypeError, IndexError, AttributeError) as exc:
+        raise ImpError(f"{path} is not an impcli result JSON ({exc})".splitlines()[0]) from None
+    try:
+        check_result(result)
+    except ImpError as exc:
+        raise ImpError(f"{path}: {exc}") from None
+    return result
 
 
 # Array fields of a result and the width of one row (0: one value per row).
@@ -190,6 +202,10 @@ def viz(result_path: str, out: str | None, images: str | None, iterations: bool,
     result = read_result(path)
     target = Path(out) if out else path.with_suffix(".png")
     check_output_path(str(target), "--out")
+    if target.resolve() == path.resolve() or (target.exists() and os.path.samefile(target, path)):
+        from .. import ImpError
+
+        raise ImpError(f"--out {target} is the result file itself; refusing to overwrite it")
     render(result, target, json_path=path, images=images, gt=gt, iterations=iterations, epipolar=epipolar)
     if not quiet:
         stdout_console().print(f"Wrote {target}")

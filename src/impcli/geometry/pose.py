@@ -121,6 +121,36 @@ def intrinsics_from_array(K: np.ndarray) -> np.ndarray:
     return K
 
 
+#: A plausible camera: focal lengths of at least this many pixels (below, one pixel spans
+#: more than 14 degrees of view) ...
+MIN_FOCAL_PX = 4.0
+#: ... fx / fy within this factor of each other (pixels are nearly square) ...
+MAX_ASPECT = 10.0
+#: ... a skew of at most this fraction of the focal length (real sensors have none) ...
+MAX_SKEW = 0.1
+#: ... and the principal point inside the image grown by this fraction of its size per side
+#: (cropped or off-centre images move it, but not far outside).
+PRINCIPAL_MARGIN = 0.5
+
+
+def implausible_camera(K: np.ndarray, size: tuple[int, int]) -> str | None:
+    """Why K (validated by intrinsics_from_array) cannot be the camera of a (width, height)
+    image, or None. Catches units mix-ups (metres, normalised coordinates) and swapped values."""
+    fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
+    width, height = size
+    if min(fx, fy) < MIN_FOCAL_PX:
+        return (f"focal length {min(fx, fy):g} px is below {MIN_FOCAL_PX:g} px "
+                "(intrinsics are in pixels of the original image)")
+    if max(fx, fy) > MAX_ASPECT * min(fx, fy):
+        return f"fx = {fx:g} and fy = {fy:g} differ by more than {MAX_ASPECT:g}x"
+    if abs(skew) > MAX_SKEW * max(fx, fy):
+        return f"skew {skew:g} px is more than {MAX_SKEW:g} of the focal length {max(fx, fy):g} px"
+    mx, my = PRINCIPAL_MARGIN * width, PRINCIPAL_MARGIN * height
+    if not (-mx <= cx <= width - 1 + mx and -my <= cy <= height - 1 + my):
+        return f"principal point ({cx:g}, {cy:g}) lies far outside the {width}x{height} image"
+    return None
+
+
 def intrinsics_from_string(text: str) -> np.ndarray:
     """Parse "fx,fy,cx,cy" (or nine comma/space-separated numbers, row-major K) into a 3x3 K."""
     parts = [p for p in text.replace(",", " ").split()]

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from .. import ImpError
+from ..safe_torch import load_tensors
 from .sinkhorn import log_optimal_transport
 
 
@@ -41,14 +42,53 @@ class IMPConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "IMPConfig":
+        """The config stored in a weights file, refused (ImpError) unless every value is sane.
+
+        A file may come from anyone: a config asking for a width of a million would have
+        the network allocate terabytes before its tensors are even compared.
+        """
+        if not isinstance(d, dict):
+            raise ImpError(f"the IMP config must be a mapping, not a {type(d).__name__}")
         known = {f.name for f in fields(IMPConfig)}
         unknown = set(d) - known
         if unknown:
             raise ImpError(f"unknown IMP config fields: {sorted(unknown)}")
         d = dict(d)
         if "encoder_layers" in d:
+            if not isinstance(d["encoder_layers"], (list, tuple)):
+                raise ImpError("IMP config encoder_layers must be a list of layer widths")
             d["encoder_layers"] = tuple(d["encoder_layers"])
-        return IMPConfig(**d)
+        config = IMPConfig(**d)
+        config.check()
+        return config
+
+    def check(self) -> None:
+        """ImpError naming the first value outside the range any real network uses."""
+        def whole(name: str, value: Any, low: int, high: int) -> None:
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ImpError(f"IMP config {name} must be a whole number in {low}..{high}, got {value!r}")
+
+        if not isinstance(self.features, str):
+            raise ImpError(f"IMP config features must be a name, got {self.features!r}")
+        whole("descriptor_dim", self.descriptor_dim, 1, MAX_WIDTH)
+        whole("num_heads", self.num_heads, 1, 64)
+        if self.descriptor_dim % self.num_heads:
+            raise ImpError(f"IMP config descriptor_dim {self.descriptor_dim} is not a multiple of "
+                           f"num_heads {self.num_heads}")
+        whole("num_blocks", self.num_blocks, 1, 64)
+        if not 1 <= len(self.encoder_layers) <= 16:
+            raise ImpError(f"IMP config encoder_layers must list 1..16 widths, got {len(self.encoder_layers)}")
+        for width in self.encoder_layers:
+            whole("encoder_layers width", width, 1, MAX_WIDTH)
+        whole("sinkhorn_iterations", self.sinkhorn_iterations, 0, 1000)
+        for name, value, low, high in (("match_threshold", self.match_threshold, 0.0, 1.0),
+                                       ("descriptor_scale", self.descriptor_scale, 0.0, 1e6)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+                raise ImpError(f"IMP config {name} must be a number in {low:g}..{high:g}, got {value!r}")
+
+
+#: The widest layer a weights file may ask for (the shipped network's is 256).
+MAX_WIDTH = 4096
 
 
 def mlp(channels: list[int]) -> nn.Sequential:
@@ -266,23 +306,43 @@ def load_weights(path: str | Path, device: str | torch.device = "cpu") -> tuple[
     path = Path(path)
     if not path.is_file():
         raise ImpError(f"matcher weights not found: {path}")
+    blob = load_tensors(path, "matcher weights")
+    if not isinstance(blob, dict):
+        raise ImpError(f"{path} is not an impcli matcher weights file (it holds a {type(blob).__name__}, not a dict)")
+    for key in ("config", "state_dict"):
+        if key not in blob:
+            raise ImpError(f"{path} is not an impcli matcher weights file (missing key {key!r})")
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise ImpError(f"cannot read matcher weights {path}: {exc.__class__.__name__}") from None
-    if not isinstance(blob, dict) or "state_dict" not in blob or "config" not in blob:
-        raise ImpError(f"{path} is not an impcli matcher weights file (no config / state_dict)")
-    model = IMP(IMPConfig.from_dict(blob["config"]))
-    try:
-        missing, unexpected = model.load_state_dict(blob["state_dict"], strict=False)
-    except RuntimeError:  # tensors of the wrong shape
-        raise ImpError(f"{path} does not fit the IMP network described by its own config") from None
-    if missing or unexpected:
-        raise ImpError(
-            f"{path} does not fit the IMP network: {len(missing)} missing and {len(unexpected)} unexpected tensors"
-        )
+        config = IMPConfig.from_dict(blob["config"])
+    except (ImpError, TypeError) as exc:
+        raise ImpError(f"bad matcher weights {path}: {exc}") from None
+    _check_tensors(path, config, blob["state_dict"])
+    model = IMP(config)
+    model.load_state_dict(blob["state_dict"])
     meta = blob.get("meta", {})
     return model.to(device).eval(), dict(meta) if isinstance(meta, dict) else {}
+
+
+def _check_tensors(path: Path, config: IMPConfig, state: Any) -> None:
+    """The file's tensors must be exactly the network's, compared before anything is allocated.
+
+    The network is built on the meta device (shapes only, no memory), so a file whose
+    config and tensors disagree costs nothing to refuse.
+    """
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ImpError(f"bad matcher weights {path}: state_dict is not a mapping of names to tensors")
+    with torch.device("meta"):
+        expected = {name: tuple(t.shape) for name, t in IMP(config).state_dict().items()}
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing or unexpected:
+        example = (missing or unexpected)[0]
+        raise ImpError(f"{path} does not fit the IMP network its config describes: {len(missing)} missing and "
+                       f"{len(unexpected)} unexpected tensors (e.g. {example!r})")
+    for name, shape in expected.items():
+        if tuple(state[name].shape) != shape:
+            raise ImpError(f"{path} does not fit the IMP network its config describes: tensor {name!r} has "
+                           f"shape {tuple(state[name].shape)}, the config needs {shape}")
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> IMP:

@@ -14,6 +14,7 @@ from .. import ImpError
 from ..devices import resolve_device
 from ..features import get_extractor
 from ..features.base import Features
+from ..geometry.pose import implausible_camera
 from ..io.images import load_image
 from ..models.imp import IMP, load_model
 from ..weights import resolve_weights
@@ -112,6 +113,10 @@ class Matcher:
         K0, K1 = _intrinsics(K0), _intrinsics(K1)
         if (K0 is None) != (K1 is None):
             raise ImpError("give intrinsics for both images or for neither")
+        for name, K, feats in (("K0", K0, feats0), ("K1", K1, feats1)):
+            problem = None if K is None else implausible_camera(K, feats.image_size)
+            if problem:
+                raise ImpError(f"implausible intrinsics {name}: {problem}")
         start = time.perf_counter()
         flags: list[str] = []
         matches = np.zeros((0, 2), np.int64)

@@ -114,3 +114,38 @@ class MatchResult:
             config=dict(d.get("config", {})),
             paths=(im0.get("path"), im1.get("path")),
         )
+
+
+def check_result(result: MatchResult) -> None:
+    """ImpError (one line) unless every array of `result` fits the others.
+
+    A result read from a file may have been edited or truncated; a plot or an export of it
+    must not fail half-way with an IndexError.
+    """
+    from .. import ImpError
+
+    for name in ("keypoints0", "keypoints1"):
+        points = getattr(result, name)
+        if points.ndim != 2 or points.shape[1] != 2:
+            raise ImpError(f"{name} must be a list of (x, y) pairs, got shape {points.shape}")
+        if not np.all(np.isfinite(points)):
+            raise ImpError(f"{name} holds NaN or infinite coordinates")
+    for name, size in (("image_size0", result.image_size0), ("image_size1", result.image_size1)):
+        if min(size) < 1:
+            raise ImpError(f"{name} must be positive, got {size[0]}x{size[1]}")
+    m = result.matches
+    if m.ndim != 2 or m.shape[1] != 2:
+        raise ImpError(f"matches must be a list of index pairs, got shape {m.shape}")
+    for column, points in ((0, result.keypoints0), (1, result.keypoints1)):
+        if len(m) and (m[:, column].min() < 0 or m[:, column].max() >= len(points)):
+            raise ImpError(f"match indices into keypoints{column} must lie in 0..{len(points) - 1}, "
+                           f"got {m[:, column].min()}..{m[:, column].max()}")
+    for name in ("scores", "inliers"):
+        values = getattr(result, name)
+        if values.shape != (len(m),):
+            raise ImpError(f"{name} must hold one value per match ({len(m)}), got shape {values.shape}")
+    for name, shape in (("F", (3, 3)), ("E", (3, 3)), ("R", (3, 3)), ("t", (3,))):
+        value = getattr(result, name)
+        if value is not None and (value.shape != shape or not np.all(np.isfinite(value))):
+            raise ImpError(f"{name} must be a finite {'x'.join(map(str, shape))} array, got shape {value.shape}")
+

@@ -35,6 +35,20 @@ def _open_cache(path: str, features: str):
         raise ImpError(str(exc)) from None
 
 
+def _build_cache(folder: str, *args, **kwargs) -> None:
+    """datasets.cache.build_cache, with a folder of other settings as one ImpError line.
+
+    A folder left by an earlier (failed) run with other settings is refused by the cache
+    with a ValueError naming both settings; for a user that is bad input, not a bug.
+    """
+    from ..datasets.cache import build_cache
+
+    try:
+        build_cache(folder, *args, **kwargs)
+    except ValueError as exc:
+        raise ImpError(f"{str(exc).strip().splitlines()[0]} (or delete {folder} to rebuild it)") from None
+
+
 def run_training(
     cfg: TrainConfig,
     generate: int = 0,
@@ -49,17 +63,15 @@ def run_training(
     generate / generate_val: synthetic pairs to build into cfg.train_dir / cfg.val_dir first
     (shards that exist are kept, so an interrupted build resumes).
     """
-    from ..datasets.cache import build_cache
-
     if generate:
         if not isinstance(cfg.train_dir, (str, Path)):
             raise ImpError("give one training folder to generate data into")
         log(f"building {generate} synthetic training pairs in {cfg.train_dir}")
-        build_cache(cfg.train_dir, 0, generate, workers=workers, texture_dir=texture_dir,
+        _build_cache(cfg.train_dir, 0, generate, workers=workers, texture_dir=texture_dir,
                     extractor=cfg.model.features, extractor_weights=feature_weights)
     if generate_val and cfg.val_dir:
         # Seeds far from the training range: the validation scenes are never trained on.
-        build_cache(cfg.val_dir, 1_000_000, generate_val, workers=workers, texture_dir=texture_dir,
+        _build_cache(cfg.val_dir, 1_000_000, generate_val, workers=workers, texture_dir=texture_dir,
                     extractor=cfg.model.features, extractor_weights=feature_weights)
     features = cfg.model.features
     val = _open_cache(cfg.val_dir, features) if cfg.val_dir else None

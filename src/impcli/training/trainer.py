@@ -14,6 +14,7 @@ import torch
 
 from .. import ImpError
 from ..devices import resolve_device
+from ..safe_torch import load_tensors
 from ..models.imp import IMP, IMPConfig, load_model, save_model
 from ..models.sinkhorn import mutual_matches
 from .augment import random_crop
@@ -284,18 +285,14 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
     A checkpoint is a file in the run folder that anyone with write access could replace;
     full unpickling would run whatever code it names. ImpError (one line) for anything else.
     """
-    try:
-        blob = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch.load raises many types for a bad file
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if "weights_only" in str(exc) or "Unsupported global" in str(exc):
-            reason = "it holds objects other than tensors and plain values, refused unread"
-        raise ImpError(f"not a training checkpoint: {path} ({reason}); delete it to start afresh") from None
+    blob = load_tensors(path, "training checkpoint", device)
     if not isinstance(blob, dict):
-        raise ImpError(f"not a training checkpoint: {path} (holds a {type(blob).__name__}, not a dict)")
+        raise ImpError(f"not a training checkpoint: {path} (holds a {type(blob).__name__}, not a dict); "
+                       "delete it to start afresh")
     missing = [key for key in CHECKPOINT_KEYS if key not in blob]
     if missing:
-        raise ImpError(f"not a training checkpoint: {path} (missing key {', '.join(missing)})")
+        raise ImpError(f"not a training checkpoint: {path} (missing key {', '.join(missing)}); "
+                       "delete it to start afresh")
     return blob
 
 
