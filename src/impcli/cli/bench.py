@@ -1,4 +1,4 @@
-"""`imp bench`: matcher speed and memory, IMP against EIMP, in one process."""
+"""`imp bench`: matcher speed and memory, IMP against EIMP, in one process; extraction per feature type."""
 
 from __future__ import annotations
 
@@ -19,15 +19,24 @@ from .common import stdout_console, user_errors
 @click.option("--weights", type=click.Path(exists=True, dir_okay=False), default=None, help="Matcher weights.")
 @click.option("--upscale", type=float, default=1.5, show_default=True,
               help="Enlarge the images first, so they give enough keypoints for the largest counts.")
+@click.option("--extractors", default="all", show_default=True,
+              help="Feature types whose extraction is timed, comma-separated; 'all': every type whose "
+                   "weights are found; 'none': skip.")
+@click.option("--extract-resize", type=int, default=1024, show_default=True,
+              help="Long side the images are resized to for the extraction timings (as imp match --resize).")
+@click.option("--extract-keypoints", type=int, default=2048, show_default=True,
+              help="Keypoint budget for the extraction timings (as imp match --max-keypoints).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the numbers here.")
 @user_errors
-def bench(images, keypoints, modes, runs, threads, weights, upscale, json_out):
-    """Time the matcher alone (extraction is timed separately) on one image pair.
+def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors, extract_resize, extract_keypoints,
+          json_out):
+    """Time the matcher alone on one image pair, then each feature type's extraction.
 
     \b
     Example:
       imp bench --threads 2 --json bench.json        the bundled example pair
       imp bench a.jpg b.jpg --keypoints 1024,2048 --runs 5
+      imp bench --keypoints 2048 --modes imp --extractors rootsift,aliked
     """
     from rich.console import Console
     from rich.table import Table
@@ -43,9 +52,16 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, json_out):
         counts = [int(k) for k in keypoints.split(",") if k.strip()]
     except ValueError:
         raise ImpError(f"--keypoints must be comma-separated integers, not {keypoints!r}") from None
+    if extract_keypoints < 1 or extract_resize < 0:
+        raise ImpError("--extract-keypoints must be positive and --extract-resize at least 0")
+    chosen = extractors.strip().lower()
+    extractor_names = None if chosen == "all" else [] if chosen == "none" else \
+        [name.strip() for name in chosen.split(",") if name.strip()]
     console = Console(stderr=True)
     report = run_benchmark(image0, image1, counts, [m.strip() for m in modes.split(",") if m.strip()], runs=runs,
-                           threads=threads, weights=weights, upscale=upscale, progress=console.print)
+                           threads=threads, weights=weights, upscale=upscale, progress=console.print,
+                           extractors=extractor_names, extract_resize=extract_resize or None,
+                           extract_keypoints=extract_keypoints)
 
     table = Table(title=f"matcher time per pair, {report.threads} threads, {report.machine}")
     for col in ("keypoints", "mode", "median time", "x imp-all", "blocks run", "kept in last block", "matches",
@@ -61,5 +77,17 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, json_out):
         out.width = 150  # a file or pipe: do not squeeze the table into 80 columns
     out.print(table)
     click.echo(f"feature extraction: {report.extract_s:.3f} s per image ({report.image_size[0]}x{report.image_size[1]})")
+    if report.extraction:
+        extraction = Table(title=f"feature extraction per image, {report.threads} threads")
+        for col in ("features", "image size", "keypoint budget", "keypoints", "median time"):
+            extraction.add_column(col, justify="right")
+        for row in report.extraction:
+            size = f"{row.image_size[0]}x{row.image_size[1]}"
+            extraction.add_row(row.features, size, str(row.max_keypoints or "-"), f"{row.keypoints:.0f}",
+                               f"{row.median_s:.3f} s")
+        out.print(extraction)
+    for name, reason in report.extraction_skipped.items():
+        first = reason.split(";")[0]
+        click.echo(f"{name} extraction: not timed ({first}; imp info says where weights are looked for)")
     if json_out:
         write_json_atomic(json_out, report.to_dict())

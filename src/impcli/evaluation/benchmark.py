@@ -1,8 +1,10 @@
-"""Speed and memory of the matcher alone, IMP against EIMP, at growing keypoint counts.
+"""Speed and memory of the matcher alone, IMP against EIMP, at growing keypoint counts; and
+the time each feature type takes to extract.
 
 Everything runs in one process, on the same features: the pair's keypoints are extracted
 once (timed separately) at the largest count and the top-N by score are used for each N.
 Peak memory is the process's resident set size sampled while a configuration runs.
+Extraction is timed per feature type on the pair at the matching commands' working size.
 """
 
 from __future__ import annotations
@@ -71,12 +73,27 @@ class BenchRow:
 
 
 @dataclass
+class ExtractionRow:
+    """One feature type's extraction time per image (median over both images and all runs)."""
+
+    features: str
+    image_size: tuple[int, int]  # (width, height) the extractor saw, of the first image
+    max_keypoints: int | None  # the budget; None: no limit
+    keypoints: float  # mean over the two images
+    median_s: float
+    runs_s: list[float]
+
+
+@dataclass
 class BenchReport:
     threads: int
     extract_s: float
     image_size: tuple[int, int]
     rows: list[BenchRow] = field(default_factory=list)
     machine: str = ""
+    extraction: list[ExtractionRow] = field(default_factory=list)
+    #: feature type -> why its extraction was not timed (its weights were not found)
+    extraction_skipped: dict[str, str] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -106,6 +123,50 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} logical CPUs"
 
 
+def load_extractors(names: list[str] | None, max_keypoints: int = 2048) -> tuple[dict, dict[str, str]]:
+    """The extractors to time, by name, and {name: why not} for those left out.
+
+    `names` None means every registered type, leaving out those whose weights are not found;
+    a type named explicitly must be available (ImpError otherwise).
+    """
+    from .. import ImpError
+    from ..features import EXTRACTORS, get_extractor
+
+    extractors, skipped = {}, {}
+    for name in list(EXTRACTORS) if names is None else [n.strip().lower() for n in names]:
+        try:
+            extractors[name] = get_extractor(name, max_keypoints=max_keypoints)
+        except ImpError as error:
+            if names is not None:
+                raise
+            skipped[name] = str(error)
+    return extractors, skipped
+
+
+def time_extraction(image0, image1, extractors: dict, resize: int | None = 1024, runs: int = 3) -> list[ExtractionRow]:
+    """Time each extractor's `extract` on both images (`runs` times each, after a warm-up).
+
+    The images are loaded once, at `resize` as the matching commands do, so that only
+    extraction is timed.
+    """
+    from ..io.images import load_image
+
+    images = [load_image(image0, resize=resize), load_image(image1, resize=resize)]
+    rows = []
+    for name, extractor in extractors.items():
+        counts = [len(extractor.extract(image)) for image in images]  # warm-up
+        times = []
+        for _ in range(runs):
+            for image in images:
+                start = time.perf_counter()
+                extractor.extract(image)
+                times.append(time.perf_counter() - start)
+        budget = getattr(extractor, "max_keypoints", None)
+        rows.append(ExtractionRow(name, images[0].size, budget, float(np.mean(counts)), statistics.median(times),
+                                  times))
+    return rows
+
+
 def run_benchmark(
     image0,
     image1,
@@ -116,8 +177,12 @@ def run_benchmark(
     weights: str | os.PathLike | None = None,
     upscale: float = 1.0,
     progress: Callable[[str], None] | None = None,
+    extractors: list[str] | None = None,
+    extract_resize: int | None = 1024,
+    extract_keypoints: int = 2048,
 ) -> BenchReport:
-    """Time Matcher.match_features per mode and keypoint count (median of `runs` after a warm-up)."""
+    """Time Matcher.match_features per mode and keypoint count (median of `runs` after a warm-up),
+    then each feature type's extraction (`load_extractors`, `time_extraction`; [] times none)."""
     import cv2
     import torch
 
@@ -134,6 +199,8 @@ def run_benchmark(
 
         raise ImpError(f"unknown benchmark modes {unknown}; known: {', '.join(MODES)}")
 
+    # Built first, so that a type named but not available fails before the long matcher runs.
+    extracting, skipped = load_extractors(extractors, extract_keypoints) if extractors != [] else ({}, {})
     matchers = {m: Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads, **MODES[m])
                 for m in modes}
     first = next(iter(matchers.values()))
@@ -172,6 +239,11 @@ def run_benchmark(
             if progress:
                 progress(f"{mode:8s} {n:5d} kpts: {row.median_s:.3f} s, {row.blocks:.1f} blocks, "
                          f"{row.peak_rss_gb:.2f} GB")
+    report.extraction = time_extraction(image0, image1, extracting, resize=extract_resize, runs=runs)
+    report.extraction_skipped = skipped
+    if progress:
+        for row in report.extraction:
+            progress(f"{row.features} extraction: {row.median_s:.3f} s per image")
     return report
 
 
