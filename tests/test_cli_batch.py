@@ -89,7 +89,7 @@ def test_hdf5_files_hold_features_and_matches(first_run, random_weights):
         names = sorted(str(g.attrs["name"]) for g in f.values() if g.attrs.get("complete"))
         assert names == ["herzjesu_0.jpg", "herzjesu_1.jpg", "sub/c.jpg"]  # '/' escaped, not a subgroup
         g = f["sub%2Fc.jpg"]
-        assert g["keypoints"].shape[1] == 2 and g["descriptors"].shape == (len(g["keypoints"]), 128)
+        assert g["keypoints"].shape[1] == 2 and g["descriptors"].shape == (128, len(g["keypoints"]))  # hloc: D x N
         assert list(g.attrs["image_size"]) == [640, 427]
     store = MatchStore(out / "matches.h5", json.loads(h5py.File(out / "matches.h5", "r").attrs["settings"]))
     assert sorted(store.pairs()) == [("herzjesu_0.jpg", "herzjesu_1.jpg"), ("herzjesu_1.jpg", "sub/c.jpg")]
@@ -217,10 +217,9 @@ def test_sigkill_mid_batch_leaves_valid_files_and_a_rerun_finishes_the_rest(tmp_
         child.wait(timeout=30)
     assert child.returncode == -signal.SIGKILL
 
-    with h5py.File(out / "features.h5", "r") as f:
-        assert len(f) == 3
-    with h5py.File(out / "matches.h5", "r") as f:
-        done = sum(1 for first in f.values() for g in first.values() if g.attrs.get("complete"))
+    # Through the stores, which count each group once (hloc's soft links reach some twice).
+    assert sorted(FeatureStore.open(out / "features.h5").names()) == sorted(names)
+    done = len(MatchStore.open(out / "matches.h5").pairs())
     assert 2 <= done < 6, f"{done} pairs were finished before the kill"
     finished = {p.name: p.stat().st_mtime_ns for p in json_dir.glob("*.json")}
 

@@ -7,7 +7,15 @@ its write) counts as missing and is rewritten on resume. Ctrl-C and SIGTERM are 
 during a write, so they too land between writes.
 
 Group names escape image names reversibly (`escape_name`), so that names with '/' (subfolders)
-or '%' cannot collide; the true names are stored as attributes. Each image and each pair is
+or '%' cannot collide; the true names are stored as attributes.
+
+Both files are also in hloc's layout, so that hloc's `reconstruction`, `triangulation` and
+`localize_sfm` read them unchanged: per image `keypoints` (N, 2), `descriptors` as D x N,
+`scores`, `image_size`; per pair, at hloc's pair name (`names_to_pair`: '/' in a name
+becomes '-', the two joined by '/'), `matches0` (index into image 1 or -1 for each keypoint
+of image 0) and `matching_scores0`. Where hloc's path differs from the escaped one (a
+subfolder, say) a soft link at hloc's path points to our group. The file attribute
+`layout` says so; files written before it are refused with the fix. Each image and each pair is
 read and written on its own (`write`, `read`, `in`), which is what shards of a larger run
 build on.
 """
@@ -33,6 +41,8 @@ from ..io.results import to_json
 
 #: Written last in every group: a group without it was interrupted and is rewritten.
 COMPLETE = "complete"
+#: The `layout` attribute of files in hloc's layout (descriptors D x N, matches0).
+LAYOUT = "hloc"
 
 # How long to wait for another process (an h5py reader, say) to release its lock on a file.
 _LOCK_WAIT_S = 10.0
@@ -53,6 +63,26 @@ def escape_name(name: str) -> str:
 def pair_key(name0: str, name1: str) -> str:
     """The group of a pair in matches.h5: `escaped(name0)/escaped(name1)`."""
     return f"{escape_name(name0)}/{escape_name(name1)}"
+
+
+def hloc_pair_name(name0: str, name1: str) -> str:
+    """hloc's name of a pair (hloc.utils.parsers.names_to_pair)."""
+    return "/".join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def _is_link(f: h5py.File, path: str) -> bool:
+    return isinstance(f.get(path, getlink=True), h5py.SoftLink)
+
+
+def _link_for_hloc(f: h5py.File, hloc_path: str, key: str) -> None:
+    """A soft link at hloc's path to our group, where the two differ and hloc's is free."""
+    if hloc_path == key:
+        return
+    if hloc_path in f:
+        if not _is_link(f, hloc_path):
+            return  # another image's (or pair's) real group: leave it
+        del f[hloc_path]
+    f[hloc_path] = h5py.SoftLink(f"/{key}")
 
 
 # --- signals ---------------------------------------------------------------------------------
@@ -152,6 +182,11 @@ class _H5Store:
             with self._open("r") as f:
                 kind, stored, empty = f.attrs.get("format"), f.attrs.get("settings"), len(f) == 0
             if stored is not None and kind == f"impcli-{self.kind}":
+                with self._open("r") as f:
+                    layout = f.attrs.get("layout")
+                if layout != LAYOUT:
+                    raise ImpError(f"{self.path} was written by an older impcli (not in hloc's layout); "
+                                   "delete it or use another output folder")
                 _check_same_settings(self.path, json.loads(stored), self.settings)
                 return
             # An empty file is what a kill during the very first write leaves: start it again.
@@ -161,10 +196,12 @@ class _H5Store:
             f.attrs["format"] = f"impcli-{self.kind}"
             f.attrs["version"] = __version__
             f.attrs["settings"] = to_json(self.settings)
+            f.attrs["layout"] = LAYOUT
 
     def _is_complete(self, key: str) -> bool:
         with self._open("r") as f:
-            return key in f and bool(f[key].attrs.get(COMPLETE, False))
+            # A soft link is hloc's name for another group: never this key's own result.
+            return key in f and not _is_link(f, key) and bool(f[key].attrs.get(COMPLETE, False))
 
     def _replace_group(self, f: h5py.File, key: str) -> h5py.Group:
         """A fresh, empty group at `key` (an interrupted earlier write is dropped)."""
@@ -188,8 +225,9 @@ def _check_same_settings(path: Path, stored: dict[str, Any], wanted: dict[str, A
 
 
 class FeatureStore(_H5Store):
-    """features.h5: per image `keypoints` (N, 2), `descriptors` (N, D), `scores` (N,), in
-    original pixels; attributes `name`, `image_size` (width, height) and `complete`."""
+    """features.h5: per image `keypoints` (N, 2), `descriptors` (D, N) as hloc's, `scores` (N,),
+    `image_size` (width, height), in original pixels; attributes `name`, `image_size` and
+    `complete`."""
 
     kind = "features"
 
@@ -200,11 +238,13 @@ class FeatureStore(_H5Store):
         with self._writing() as f:
             g = self._replace_group(f, escape_name(name))
             g.create_dataset("keypoints", data=np.asarray(features.keypoints, np.float32).reshape(-1, 2))
-            g.create_dataset("descriptors", data=np.asarray(features.descriptors, np.float32))
+            g.create_dataset("descriptors", data=np.asarray(features.descriptors, np.float32).T)
             g.create_dataset("scores", data=np.asarray(features.scores, np.float32).reshape(-1))
+            g.create_dataset("image_size", data=np.asarray(features.image_size, np.int64))
             g.attrs["name"] = name
             g.attrs["image_size"] = np.asarray(features.image_size, np.int64)
             g.attrs[COMPLETE] = True
+            _link_for_hloc(f, name, escape_name(name))
 
     def read(self, name: str) -> Features:
         key = escape_name(name)
@@ -216,14 +256,15 @@ class FeatureStore(_H5Store):
             return Features(
                 keypoints=g["keypoints"][()],
                 scores=g["scores"][()],
-                descriptors=g["descriptors"][()],
+                descriptors=g["descriptors"][()].T,
                 image_size=(width, height),
             )
 
     def names(self) -> list[str]:
         """Names of the images whose features are complete."""
         with self._open("r") as f:
-            return [str(g.attrs["name"]) for g in f.values() if g.attrs.get(COMPLETE, False)]
+            # dict.fromkeys: hloc's soft links reach some groups twice.
+            return list(dict.fromkeys(str(g.attrs["name"]) for g in f.values() if g.attrs.get(COMPLETE, False)))
 
 
 _GEOMETRY = ("F", "E", "R", "t", "K0", "K1")
@@ -233,7 +274,7 @@ _JSON_ATTRS = ("iterations", "flags", "timing", "config")
 class MatchStore(_H5Store):
     """matches.h5: per pair group `escaped(name0)/escaped(name1)` with `matches` (M, 2) int32
     indices into the features of name0 / name1, `scores` (M,), `inliers` (M,) uint8, and F, E,
-    R, t, K0, K1 where known; attributes `name0`, `name1`, `num_matches`, `num_inliers`,
+    R, t, K0, K1 where known; hloc's `matches0` (N0,) and `matching_scores0` (N0,); attributes `name0`, `name1`, `num_matches`, `num_inliers`,
     `iterations`, `flags`, `timing`, `config` (JSON text) and, last, `complete`."""
 
     kind = "matches"
@@ -248,6 +289,9 @@ class MatchStore(_H5Store):
             g.create_dataset("matches", data=np.asarray(result.matches, np.int32).reshape(-1, 2))
             g.create_dataset("scores", data=np.asarray(result.scores, np.float32).reshape(-1))
             g.create_dataset("inliers", data=np.asarray(result.inliers, np.uint8).reshape(-1))
+            matches0, scores0 = _hloc_matches(result)
+            g.create_dataset("matches0", data=matches0)
+            g.create_dataset("matching_scores0", data=scores0)
             values = {"F": result.F, "E": result.E, "R": result.R, "t": result.t, "K0": K0, "K1": K1}
             for key in _GEOMETRY:
                 if values[key] is not None:
@@ -258,12 +302,13 @@ class MatchStore(_H5Store):
             for key in _JSON_ATTRS:
                 g.attrs[key] = to_json(getattr(result, key))
             g.attrs[COMPLETE] = True
+            _link_for_hloc(f, hloc_pair_name(name0, name1), pair_key(name0, name1))
 
     def read(self, name0: str, name1: str) -> dict[str, Any]:
         """The stored arrays and attributes of a pair; absent geometry is None."""
         key = pair_key(name0, name1)
         with self._open("r") as f:
-            if key not in f or not f[key].attrs.get(COMPLETE, False):
+            if key not in f or _is_link(f, key) or not f[key].attrs.get(COMPLETE, False):
                 raise ImpError(f"no matches for {name0} {name1} in {self.path}")
             g = f[key]
             out: dict[str, Any] = {
@@ -285,4 +330,15 @@ class MatchStore(_H5Store):
                 for g in first.values():
                     if g.attrs.get(COMPLETE, False):
                         found.append((str(g.attrs["name0"]), str(g.attrs["name1"])))
-        return found
+        return list(dict.fromkeys(found))  # hloc's soft links reach some groups twice
+
+
+def _hloc_matches(result: Any) -> tuple[np.ndarray, np.ndarray]:
+    """hloc's `matches0` and `matching_scores0`: per keypoint of image 0 its match or -1."""
+    count = len(result.keypoints0)
+    matches = np.asarray(result.matches, np.int64).reshape(-1, 2)
+    matches0 = np.full(count, -1, np.int32)
+    scores0 = np.zeros(count, np.float32)
+    matches0[matches[:, 0]] = matches[:, 1]
+    scores0[matches[:, 0]] = np.asarray(result.scores, np.float32).reshape(-1)
+    return matches0, scores0
