@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 import impcli.features.aliked as aliked
 from impcli import ImpError
-from impcli.features import EXTRACTORS, get_extractor
+from impcli.features import EXTRACTORS, extractor_class, get_extractor
 from impcli.features.aliked import (
     ALIKED,
     MODELS,
@@ -233,6 +233,7 @@ def test_registry_builds_aliked(random_aliked: Path) -> None:
     assert "aliked" in EXTRACTORS
     extractor = get_extractor("aliked", max_keypoints=100, weights=random_aliked)
     assert isinstance(extractor, ALIKED) and extractor.descriptor_dim == 64  # t16 is 64-d
+    assert extractor_class("aliked").descriptor_dim == 128, "the default model's, for imp train"
 
 
 def test_extract_gives_well_formed_features_in_original_pixels(random_aliked: Path, herzjesu) -> None:
@@ -326,3 +327,18 @@ def test_info_reports_where_the_aliked_weights_are(random_aliked: Path, monkeypa
     assert report["weights"]["aliked"] == str(random_aliked.resolve())
     assert report["environment"][ENV_VAR] == str(random_aliked)
     assert "matcher (aliked)" in report["weights"], "a matcher line for every registered feature type"
+
+
+def test_aliked_features_fill_a_training_cache(random_aliked: Path, texture_dir: Path, tmp_path: Path) -> None:
+    """The synthetic training-cache builder takes its extractor from the registry, ALIKED included."""
+    import json
+
+    from impcli.datasets.cache import build_cache, load_cache
+
+    torch.set_num_threads(1)
+    build_cache(tmp_path / "cache", 3, 1, max_keypoints=128, texture_dir=texture_dir, size=(320, 240),
+                progress=False, extractor="aliked", extractor_weights=random_aliked)
+    record = load_cache(tmp_path / "cache")[0]
+    assert record["descriptors0"].shape[1] == 64 and 0 < len(record["keypoints0"]) <= 128
+    spec = json.loads((tmp_path / "cache" / "cache.json").read_text())
+    assert spec["extractor"] == "aliked" and spec["extractor_weights"] == str(random_aliked.resolve())

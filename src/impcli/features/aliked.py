@@ -393,6 +393,8 @@ class ALIKED:
     """
 
     name = "aliked"
+    #: The default model's; each instance has its network's (64 for aliked-t16).
+    descriptor_dim = MODELS[DEFAULT_MODEL].dim
 
     def __init__(
         self,
