@@ -6,7 +6,9 @@ to the ORIGINAL image (the image as displayed, i.e. after EXIF orientation).
 
 from __future__ import annotations
 
+import math
 import os
+import threading
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -25,6 +27,15 @@ SUPPORTED_FORMATS: tuple[str, ...] = ("JPEG", "PNG", "PPM", "TIFF", "WEBP", "BMP
 
 #: An image needs at least this many pixels per side to have a gradient at all.
 MIN_SIDE = 2
+
+#: Files with more pixels are refused unless a higher limit is given (--max-pixels): Pillow's
+#: own decompression-bomb limit, 89.5 MP (a 2 GB RGBA image's worth of pixels).
+DEFAULT_MAX_PIXELS = 89_478_485
+
+_ORIENTATION = 0x0112  # the EXIF orientation tag
+
+#: Rows converted to grey at a time: a large colour image never exists as float32 RGB.
+_ROWS_PER_CHUNK = 256
 
 # ITU-R BT.601 luma, the weights Pillow and OpenCV use for grey conversion.
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
@@ -58,22 +69,26 @@ class LoadedImage:
         return (xy + 0.5) * s - 0.5
 
 
-def load_image(source: ImageSource, resize: int | None = 1024) -> LoadedImage:
+def load_image(source: ImageSource, resize: int | None = 1024,
+               max_pixels: int | None = DEFAULT_MAX_PIXELS) -> LoadedImage:
     """Load an image file or array as grey float32, its long side at most `resize` pixels.
 
     `source` is a path (JPEG, PNG, PGM/PPM, TIFF, WebP, BMP, GIF) or a numpy array (uint8,
     uint16 or float; HxW, HxWx3 or HxWx4, colour in RGB order). `resize` None or 0 keeps the
-    original size; images are never upscaled. Raises ImpError on any unreadable input.
+    original size; images are never upscaled. A file of more than `max_pixels` pixels is
+    refused before it is decoded (None: no limit); a JPEG at least twice the working size is
+    decoded straight to a reduced size, so memory follows the working size, not the file's.
+    Raises ImpError on any unreadable input.
     """
     target = _check_resize(resize)
     if isinstance(source, np.ndarray):
-        gray, path = _gray_from_array(source, "array"), None
+        gray, path, original = _gray_from_array(source, "array"), None, None
     elif isinstance(source, (str, os.PathLike)):
         path = os.fspath(source)
-        gray = _gray_from_file(Path(path))
+        gray, original = _gray_from_file(Path(path), target, _check_max_pixels(max_pixels))
     else:
         raise ImpError(f"cannot load an image from a {type(source).__name__}; give a path or a numpy array")
-    return _resized(gray, target, path)
+    return _resized(gray, target, path, original)
 
 
 def _check_resize(resize: int | None) -> int | None:
@@ -85,10 +100,26 @@ def _check_resize(resize: int | None) -> int | None:
     return int(resize)
 
 
-def _resized(gray: np.ndarray, target: int | None, path: str | None) -> LoadedImage:
-    """Shrink `gray` so its long side is at most `target`, remembering the per-axis scale."""
+def _check_max_pixels(max_pixels: int | None) -> int | None:
+    if max_pixels is None:
+        return None
+    if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, np.integer)) or max_pixels < 1:
+        raise ImpError(f"max_pixels must be a positive integer or None, not {max_pixels!r}")
+    return int(max_pixels)
+
+
+def _resized(gray: np.ndarray, target: int | None, path: str | None,
+             original: tuple[int, int] | None = None) -> LoadedImage:
+    """Shrink `gray` so its long side is at most `target`, remembering the per-axis scale.
+
+    `original`: the (width, height) of the image in the file when `gray` was decoded at a
+    reduced size already; the working size and the scales are computed from it, so they are
+    the same as for a full decode.
+    """
     h, w = gray.shape
     name = path if path is not None else "array"
+    if original is not None:
+        w, h = original
     if w < MIN_SIDE or h < MIN_SIDE:
         raise ImpError(f"image too small: {name} is {w}x{h} pixels, need at least {MIN_SIDE}x{MIN_SIDE}")
     if target is None or max(w, h) <= target:
@@ -105,8 +136,12 @@ def _resized(gray: np.ndarray, target: int | None, path: str | None) -> LoadedIm
 # --- files -----------------------------------------------------------------------------------
 
 
-def _gray_from_file(path: Path) -> np.ndarray:
-    """Decode an image file to grey float32 in [0, 1], EXIF orientation applied."""
+def _gray_from_file(path: Path, target: int | None, max_pixels: int | None) -> tuple[np.ndarray, tuple[int, int]]:
+    """Decode an image file to grey float32 in [0, 1], EXIF orientation applied.
+
+    Returns the grey image (reduced already for a large JPEG, see `_draft`) and the
+    (width, height) of the full image as displayed.
+    """
     if not path.exists():
         raise ImpError(f"image not found: {path}")
     if path.is_dir():
@@ -115,10 +150,21 @@ def _gray_from_file(path: Path) -> np.ndarray:
         raise ImpError(f"image file is empty (0 bytes): {path}")
     with _strict_pillow():
         try:
-            with Image.open(path, formats=SUPPORTED_FORMATS) as image:
+            with _open_unlimited(path) as image:
+                width, height = image.size
+                if max_pixels is not None and width * height > max_pixels:
+                    raise ImpError(
+                        f"image too large to load safely: {path} is {width}x{height} = {width * height / 1e6:.1f} MP, "
+                        f"over the limit of {max_pixels / 1e6:.1f} MP (raise it with --max-pixels)"
+                    )
+                _draft(image, target)
                 image.load()
+                if _transposed(image):
+                    width, height = height, width
                 image = _oriented(image)
                 array = np.asarray(_decodable(image))
+        except ImpError:
+            raise
         except Image.UnidentifiedImageError:
             formats = ", ".join(SUPPORTED_FORMATS)
             raise ImpError(f"unknown or corrupt image format: {path} (supported: {formats})") from None
@@ -126,7 +172,48 @@ def _gray_from_file(path: Path) -> np.ndarray:
             raise ImpError(f"image too large to load safely: {path} ({_first_line(exc)})") from None
         except Exception as exc:  # noqa: BLE001 - Pillow's decoders raise many types for bad data
             raise ImpError(f"cannot read image {path}: {_first_line(exc)}") from None
-    return _gray_from_array(array, str(path))
+    return _gray_from_array(array, str(path)), (width, height)
+
+
+#: Pillow's pixel limit is one global; it is lifted only while a file's header is read.
+_PILLOW_LIMIT = threading.Lock()
+
+
+def _open_unlimited(path: Path) -> Image.Image:
+    """Image.open without Pillow's own pixel limit: `max_pixels` replaces it (checked by the
+    caller from the header, before any pixel is decoded)."""
+    with _PILLOW_LIMIT:
+        previous = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None
+        try:
+            return Image.open(path, formats=SUPPORTED_FORMATS)
+        finally:
+            Image.MAX_IMAGE_PIXELS = previous
+
+
+def _draft(image: Image.Image, target: int | None) -> None:
+    """Let a JPEG decode at 1/2, 1/4 or 1/8 of its size when that still covers the working size.
+
+    libjpeg scales in the DCT domain, so an 81 MP photo read for a 640 px working size never
+    exists at full size in memory. Images less than twice the working size are decoded in
+    full as before (their pixels, hence their keypoints, stay exactly the same).
+    """
+    if target is None or image.format != "JPEG":
+        return
+    width, height = image.size
+    factor = target / max(width, height)
+    if factor > 0.5:
+        return
+    needed = (max(MIN_SIDE, math.ceil(width * factor)), max(MIN_SIDE, math.ceil(height * factor)))
+    image.draft(image.mode, needed)
+
+
+def _transposed(image: Image.Image) -> bool:
+    """Does the EXIF orientation swap width and height (orientations 5 to 8)?"""
+    try:
+        return image.getexif().get(_ORIENTATION, 1) in (5, 6, 7, 8)
+    except Exception:  # noqa: BLE001 - broken EXIF is ignored, as in _oriented
+        return False
 
 
 @contextmanager
@@ -190,6 +277,13 @@ def _gray_from_array(array: np.ndarray, name: str) -> np.ndarray:
     if not array.dtype.isnative:
         # Big-endian 16-bit data (PGM, some TIFFs) would not compare equal to np.uint16.
         array = array.astype(array.dtype.newbyteorder("="))
+    if array.ndim == 3 and array.dtype in (np.uint8, np.uint16):
+        # A fixed scale per type: rows can be converted a block at a time, with the same result.
+        gray = np.empty(array.shape[:2], np.float32)
+        for start in range(0, array.shape[0], _ROWS_PER_CHUNK):
+            rows = slice(start, start + _ROWS_PER_CHUNK)
+            gray[rows] = _to_unit_range(array[rows], name) @ _LUMA
+        return gray
     unit = _to_unit_range(array, name)
     if unit.ndim == 3:
         unit = unit @ _LUMA

@@ -93,7 +93,7 @@ class Matcher:
     # ---------------------------------------------------------------------------------------
     def extract(self, image: ImageInput) -> Features:
         """Features of one image (coordinates in original pixels)."""
-        loaded = load_image(image, resize=self.options.resize)
+        loaded = load_image(image, resize=self.options.resize, max_pixels=self.options.max_pixels)
         return self.extractor.extract(loaded)
 
     def match(self, image0: ImageInput, image1: ImageInput, K0: Any = None, K1: Any = None) -> MatchResult:

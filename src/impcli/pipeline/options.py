@@ -70,6 +70,10 @@ class MatcherOptions:
     max_keypoints: int = option(2048, "Keypoints kept per image (strongest first).", minimum=1)
     resize: int | None = option(1024, "Long image side used for extraction, in pixels; 0 keeps the original size.",
                                 minimum=0)
+    # io.images.DEFAULT_MAX_PIXELS, Pillow's decompression-bomb limit (a test checks they agree).
+    max_pixels: int = option(89_478_485, "Refuse image files with more pixels than this (a guard against "
+                                         "decompression bombs; large JPEGs are decoded at the working size).",
+                             minimum=1)
     device: str = option("cpu", "auto uses CUDA when available.", cli_choices=DEVICES, cli_default="auto")
     threads: int | None = option(None, "CPU threads for torch and OpenCV (default: their own choice).", minimum=1)
     weights: str | None = option(
