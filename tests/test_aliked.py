@@ -342,3 +342,34 @@ def test_aliked_features_fill_a_training_cache(random_aliked: Path, texture_dir:
     assert record["descriptors0"].shape[1] == 64 and 0 < len(record["keypoints0"]) <= 128
     spec = json.loads((tmp_path / "cache" / "cache.json").read_text())
     assert spec["extractor"] == "aliked" and spec["extractor_weights"] == str(random_aliked.resolve())
+
+
+def test_imp_batch_caches_aliked_features(random_aliked: Path, herzjesu, tmp_path: Path) -> None:
+    """`imp batch --features aliked` end to end, with a random IMP made for 64-d ALIKED descriptors."""
+    import json
+
+    import h5py
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+    from impcli.models.imp import IMP, IMPConfig, save_model
+
+    torch.manual_seed(0)
+    matcher = tmp_path / "imp_aliked.pt"
+    save_model(IMP(IMPConfig(features="aliked", num_blocks=2, descriptor_dim=64)), matcher)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{herzjesu[0].name} {herzjesu[1].name}\n")
+    args = ["batch", str(pairs), "--images", str(herzjesu[0].parent), "--out", str(tmp_path / "out"),
+            "--features", "aliked", "--feature-weights", str(random_aliked), "--weights", str(matcher),
+            "--max-keypoints", "200", "--resize", "320", "--threads", "1", "--device", "cpu"]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    with h5py.File(tmp_path / "out" / "features.h5", "r") as f:
+        assert json.loads(f.attrs["settings"])["features"] == "aliked"
+        group = f[herzjesu[0].name]
+        assert group["descriptors"].shape[0] == 64 and 0 < group["keypoints"].shape[0] <= 200
+    # A second run with one more pair reads both images' ALIKED features from the cache.
+    pairs.write_text(f"{herzjesu[0].name} {herzjesu[1].name}\n{herzjesu[1].name} {herzjesu[0].name}\n")
+    again = CliRunner().invoke(cli, args)
+    assert again.exit_code == 0, again.output
+    assert "images: 2 (2 cached, 0 extracted" in again.stdout and "1 matched, 1 already done" in again.stdout
