@@ -3,11 +3,12 @@
 # "The next levers"): build synthetic data on the machine's cores while the GPU trains on it,
 # and leave the weights and logs in OUT_DIR for the held-out rule to judge on a CPU afterwards.
 #
-#   bash tools/gpu_round.sh OUT_DIR [TEXTURES]
+#   bash tools/gpu_round.sh OUT_DIR TEXTURES
 #
 # Run from the repository root; nothing is installed (PYTHONPATH=src), so the machine needs
 # torch, opencv-python-headless, click, numpy, rich and pillow. TEXTURES is a folder of photos
-# (default ../shared/data/textures); on a device machine copy it into the checkout and carry it.
+# (imp data synthetic --textures; on a device machine copy it into the checkout and carry it),
+# or the word `procedural` for procedural surfaces only (--procedural-textures).
 #
 # What it trains, and why: the CPU runs saw a median of ~270 keypoints per sample in batches
 # of 4 (the smallest pair of each batch), against 2048 at test time, because bigger samples were
@@ -27,8 +28,8 @@
 # to size the run to MINUTES).
 set -euo pipefail
 
-OUT_DIR=${1:?usage: bash tools/gpu_round.sh OUT_DIR [TEXTURES]}
-TEXTURES=${2:-../shared/data/textures}
+OUT_DIR=${1:?usage: bash tools/gpu_round.sh OUT_DIR TEXTURES (a folder of photos, or: procedural)}
+TEXTURES=${2:?usage: bash tools/gpu_round.sh OUT_DIR TEXTURES (a folder of photos, or: procedural)}
 MINUTES=${MINUTES:-5}
 BATCH=${BATCH:-16}
 KEYPOINTS=${KEYPOINTS:-1024}
@@ -49,7 +50,12 @@ CACHE=${CACHE:-/tmp/impcli-gpu-cache}
 
 export PYTHONPATH=src${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 OMP_WAIT_POLICY=PASSIVE
 PY=${PYTHON:-python3}
-[ -d "$TEXTURES" ] || { echo "error: texture folder not found: $TEXTURES" >&2; exit 2; }
+if [ "$TEXTURES" = procedural ]; then
+  textures=(--procedural-textures)
+else
+  [ -d "$TEXTURES" ] || { echo "error: texture folder not found: $TEXTURES" >&2; exit 2; }
+  textures=(--textures "$TEXTURES")
+fi
 [ "$INIT" = scratch ] || [ -f "$INIT" ] || { echo "error: starting weights not found: $INIT" >&2; exit 2; }
 mkdir -p "$OUT_DIR" "$CACHE"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT_DIR/round.log"; }
@@ -58,13 +64,13 @@ log "device $($PY -c 'import torch; print(torch.cuda.get_device_name(0) if torch
 # Data: small shards, so that training can start on the first ones; the trainer re-lists its
 # caches every 200 steps and picks up the rest as they land. Half the cores build each set.
 half=$(( WORKERS > 1 ? WORKERS / 2 : 1 ))
-$PY -m impcli.datasets.cache "$CACHE/val" --start 12000000 --num "$NUM_VAL" --workers "$WORKERS" --textures "$TEXTURES" \
+$PY -m impcli data synthetic "$CACHE/val" --start 12000000 --num "$NUM_VAL" --workers "$WORKERS" "${textures[@]}" \
     --shard-size 10 2>>"$OUT_DIR/data.log"
-setsid $PY -m impcli.datasets.cache "$CACHE/train" --start 10000000 --num "$NUM_TRAIN" --workers "$half" \
-    --textures "$TEXTURES" --shard-size 50 2>>"$OUT_DIR/data.log" &
+setsid $PY -m impcli data synthetic "$CACHE/train" --start 10000000 --num "$NUM_TRAIN" --workers "$half" \
+    "${textures[@]}" --shard-size 50 2>>"$OUT_DIR/data.log" &
 builders=$!
-setsid $PY -m impcli.datasets.cache "$CACHE/wide" --start 11000000 --num "$NUM_WIDE" --workers "$half" \
-    --textures "$TEXTURES" --shard-size 50 --baseline 0.3 1.1 --max-rotation 60 2>>"$OUT_DIR/data.log" &
+setsid $PY -m impcli data synthetic "$CACHE/wide" --start 11000000 --num "$NUM_WIDE" --workers "$half" \
+    "${textures[@]}" --shard-size 50 --baseline 0.3 1.1 --max-rotation 60 2>>"$OUT_DIR/data.log" &
 builders="$builders $!"
 until ls "$CACHE"/train/*.npz >/dev/null 2>&1 && ls "$CACHE"/wide/*.npz >/dev/null 2>&1; do sleep 2; done
 log "first shards built; validation set of $NUM_VAL pairs"

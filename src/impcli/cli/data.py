@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..features import EXTRACTORS
-from .common import user_errors
+from .common import stderr_console, user_errors
 from .progress import progress_bar
 
 #: The defaults of datasets.synthetic.CameraRange, restated so that `imp --help` imports no numpy;
@@ -36,6 +36,11 @@ def texture_folder(textures: str | None, procedural: bool) -> str | None:
         raise ImpError("synthetic pairs need textures: give --textures DIR (a folder of photographs) "
                        "or --procedural-textures")
     return textures
+
+
+def _log_lines(quiet: bool) -> bool:
+    """A line per shard where no bar can be drawn (stderr is a log file), unless --quiet."""
+    return not quiet and not stderr_console().is_terminal
 
 
 @click.group("data")
@@ -70,7 +75,7 @@ def data() -> None:
                    "the common structure moves further across the image).")
 @click.option("--repeated", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
               help="Probability that a surface carries a repeated pattern (facade windows, tiles).")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
 def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, textures: str | None,
               procedural: bool, shard_size: int, width: int, height: int, baseline: tuple[float, float],
@@ -92,7 +97,7 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
     with progress_bar(f"building {Path(out).name}", quiet) as update:
         try:
             paths = build_cache(out, start, num, workers=workers, max_keypoints=max_keypoints, texture_dir=folder,
-                                shard_size=shard_size, progress=False, size=(width, height), cameras=cameras,
+                                shard_size=shard_size, progress=_log_lines(quiet), size=(width, height), cameras=cameras,
                                 repeated=repeated, on_progress=update)
         except ValueError as exc:  # a folder built with other settings
             raise ImpError(str(exc)) from None
@@ -113,7 +118,7 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
 @click.option("--max-keypoints", type=click.IntRange(1, 32767), default=1024, show_default=True)
 @click.option("--resize", type=click.IntRange(min=0), default=640, show_default=True,
               help="Long side for extraction, in pixels; 0 keeps the full size.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
 def scenes(source: str, out: str, root: str | None, min_overlap: float, max_overlap: float, features: str,
            feature_weights: str | None, max_keypoints: int, resize: int, quiet: bool) -> None:
@@ -131,5 +136,5 @@ def scenes(source: str, out: str, root: str | None, min_overlap: float, max_over
         raise ImpError(f"no pairs in {path}")
     with progress_bar(f"building {Path(out).name}", quiet) as update:
         paths = build_scene_cache(out, pairs, features, max_keypoints, resize or None,
-                                  feature_weights=feature_weights, progress=False, on_progress=update)
+                                  feature_weights=feature_weights, progress=_log_lines(quiet), on_progress=update)
     click.echo(f"{len(paths)} shards in {out}", err=True)
