@@ -125,3 +125,41 @@ def test_records_carry_our_keypoints_and_refuse_others(model: SfmModel) -> None:
 def test_unsupported_camera_models_are_refused() -> None:
     with pytest.raises(ImpError, match="OPENCV_FISHEYE"):
         SfmView("x", "OPENCV_FISHEYE", np.zeros(8), (10, 10), np.eye(3), np.zeros(3), np.zeros((0, 2)), np.zeros(0))
+
+
+def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
+    """Five fountain-P11 views: reconstruct, label, and the labels agree with the model's poses."""
+    pytest.importorskip("pycolmap", reason='SfM labelling needs pycolmap: pip install -e ".[colmap]"')
+    from pathlib import Path
+
+    from impcli.datasets.cache import load_cache
+    from impcli.datasets.sfm import build_sfm_cache
+    from impcli.geometry.epipolar import essential_from_pose, fundamental_from_essential, sampson_distance
+
+    photos = Path(__file__).parent / "data" / "sfm_fountain" / "images"
+    report = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work",
+                             {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1},
+                             max_pairs=6, min_shared=20)
+    # No intrinsics are given (as for any photo collection): most views register.
+    assert report.images == 5 and report.registered >= 4
+    assert report.pairs == 6 == report.candidate_pairs
+    pairs = load_cache(tmp_path / "cache")
+    assert len(pairs) == 6
+    unmatched = 0
+    for k in range(len(pairs)):
+        item = pairs[k]
+        m = item["matches"]
+        assert len(m) >= 20
+        unmatched += int(item["unmatched0"].sum() + item["unmatched1"].sum())
+        # Both ends of a label are our keypoints, and our convention: the model's own poses
+        # and intrinsics put them within a few pixels of each other's epipolar lines.
+        F = fundamental_from_essential(essential_from_pose(item["R"], item["t"]), item["K0"], item["K1"])
+        d = np.sqrt(sampson_distance(F, item["keypoints0"][m[:, 0]], item["keypoints1"][m[:, 1]]))
+        assert np.median(d) < 1.0 and np.all(d < 6.0)
+        assert not (item["unmatched0"][m[:, 0]].any() or item["unmatched1"][m[:, 1]].any())
+    assert unmatched > 0
+    # A second run over the same folders reuses the reconstruction and the shards.
+    again = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work",
+                            {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1},
+                            max_pairs=6, min_shared=20)
+    assert again.pairs == 6

@@ -283,3 +283,65 @@ def write_sfm_cache(out_dir: str | Path, records: list[dict], spec: dict, shard_
             write_shard(path, chunk)
         paths.append(path)
     return paths
+
+
+@dataclass
+class SfmSceneReport:
+    """What labelling one photo folder produced (one row of `imp data sfm`'s table)."""
+
+    scene: str
+    images: int
+    registered: int
+    points: int
+    candidate_pairs: int
+    pairs: int
+    matches_per_pair: float
+    unmatched_per_pair: float
+    reconstruct_s: float
+    label_s: float
+    cache: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, matcher: Any = None, *,
+                    pairs: str = "exhaustive", max_pairs: int = 400, min_shared: int = 30, seed: int = 0,
+                    match_px: float = 3.0, unmatched_px: float = 8.0, progress: Any = None) -> SfmSceneReport:
+    """Reconstruct a photo folder (in `work`, resumable) and write its labelled pairs to `cache`.
+
+    `matcher`: a Matcher, MatcherOptions or keyword arguments for one; its features are the
+    cache's features (extracted once, for the reconstruction and the labels alike).
+    """
+    import time
+
+    from ..batch import FEATURES_FILE, FeatureStore
+    from ..reconstruction import reconstruct
+    from ..reconstruction.mapping import import_pycolmap
+
+    pycolmap = import_pycolmap()
+    photos, work = Path(photos), Path(work)
+    start = time.perf_counter()
+    run = reconstruct(photos, work, matcher, pairs=pairs, progress=progress)
+    reconstruct_s = time.perf_counter() - start
+
+    start = time.perf_counter()
+    model = model_from_pycolmap(pycolmap.Reconstruction(str(run.mapping.model_dir)))
+    candidates = covisible_pairs(model, min_shared)
+    picked = draw_pairs(candidates, max_pairs, seed)
+    if not picked:
+        raise ImpError(f"{photos}: no registered pair shares {min_shared} 3D points; nothing to label")
+    store = FeatureStore.open(work / FEATURES_FILE)
+    records = sfm_records(model, picked, store.read, kind=photos.name, match_px=match_px, unmatched_px=unmatched_px)
+    settings = store.settings
+    spec = {"scene": photos.name, "extractor": settings["features"],
+            "max_keypoints": settings.get("max_keypoints"), "resize": settings.get("resize"),
+            "pairs": pairs, "max_pairs": max_pairs, "min_shared": min_shared, "seed": seed,
+            "match_px": match_px, "unmatched_px": unmatched_px}
+    write_sfm_cache(cache, records, spec)
+    return SfmSceneReport(
+        scene=photos.name, images=run.mapping.images, registered=run.mapping.registered, points=run.mapping.points,
+        candidate_pairs=len(candidates), pairs=len(records),
+        matches_per_pair=float(np.mean([len(r["matches"]) for r in records])),
+        unmatched_per_pair=float(np.mean([r["unmatched0"].sum() + r["unmatched1"].sum() for r in records])),
+        reconstruct_s=reconstruct_s, label_s=time.perf_counter() - start, cache=str(cache))
