@@ -163,3 +163,30 @@ def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
                             {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1},
                             max_pairs=6, min_shared=20)
     assert again.pairs == 6
+
+
+def test_imp_data_sfm_labels_each_folder_and_goes_on_past_a_bad_one(tmp_path) -> None:
+    pytest.importorskip("pycolmap", reason='SfM labelling needs pycolmap: pip install -e ".[colmap]"')
+    import json
+    import shutil
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    photos = tmp_path / "fountain"
+    shutil.copytree(Path(__file__).parent / "data" / "sfm_fountain" / "images", photos)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = CliRunner().invoke(cli, ["data", "sfm", str(empty), str(photos), "--out", str(tmp_path / "cache"),
+                                      "--max-keypoints", "512", "--resize", "0", "--mode", "eimp", "--threads", "1",
+                                      "--max-pairs", "4", "--min-shared", "20", "--json", str(tmp_path / "r.json"),
+                                      "--quiet"])
+    assert result.exit_code == 2, result.output  # one folder failed, the other was labelled
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert list(report["failed"]) == ["empty"] and "no images" in report["failed"]["empty"]
+    (scene,) = report["scenes"]
+    assert scene["scene"] == "fountain" and scene["pairs"] == 4
+    assert len(list((tmp_path / "cache" / "fountain").glob("shard_*.npz"))) == 1
+    assert "fountain" in result.output

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from ..features import EXTRACTORS
-from .common import stderr_console, user_errors
+from .common import matcher_options, stderr_console, user_errors
 from .progress import progress_bar
 
 #: The defaults of datasets.synthetic.CameraRange, restated so that `imp --help` imports no numpy;
@@ -53,6 +53,7 @@ def data() -> None:
       imp data synthetic cache/wide --start 2000000 --num 1600 --baseline 0.3 1.1 --max-rotation 60 --textures photos/
       imp data scenes my_scene/ cache/my_scene
       imp data scenes scene_info/0015.npz cache/md0015 --root /data/megadepth
+      imp data sfm photos/buddha photos/sceaux --out cache/sfm     real photos, no depth (SfM)
     """
 
 
@@ -138,3 +139,91 @@ def scenes(source: str, out: str, root: str | None, min_overlap: float, max_over
         paths = build_scene_cache(out, pairs, features, max_keypoints, resize or None,
                                   feature_weights=feature_weights, progress=_log_lines(quiet), on_progress=update)
     click.echo(f"{len(paths)} shards in {out}", err=True)
+
+
+def _auto_pairs(count: int) -> str:
+    """Exhaustive pairs for small folders; retrieval beyond, where n^2 pairs cost too much."""
+    return "exhaustive" if count <= 30 else "retrieval:15"
+
+
+@data.command("sfm")
+@click.argument("photos", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Cache root: each photo folder's cache goes to OUT/<folder name>.")
+@click.option("--work", "work_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the reconstructions are kept (features, matches, model; a rerun reuses them). "
+                   "Default: OUT/.sfm")
+@click.option("--pairs", default="auto", show_default=True,
+              help="Pairs to match for the reconstruction: auto (exhaustive up to 30 images, else "
+                   "retrieval:15), exhaustive, sequential:N, retrieval:K, or a pairs file.")
+@click.option("--max-pairs", type=click.IntRange(min=1), default=400, show_default=True,
+              help="Labelled pairs per folder, drawn evenly across relative rotation.")
+@click.option("--min-shared", type=click.IntRange(min=1), default=30, show_default=True,
+              help="A pair must share this many 3D points.")
+@click.option("--match-px", type=click.FloatRange(min=0.0, min_open=True), default=3.0, show_default=True,
+              help="A track's keypoints are a match when both reproject within this many pixels.")
+@click.option("--unmatched-px", type=click.FloatRange(min=0.0, min_open=True), default=8.0, show_default=True,
+              help="A triangulated keypoint is unmatched when no keypoint lies this close to its projection.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the pair draw.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the per-folder report here.")
+@matcher_options(only=("features", "mode", "max_keypoints", "resize", "device", "threads", "weights",
+                       "feature_weights"))
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@user_errors
+def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: str, max_pairs: int, min_shared: int,
+        match_px: float, unmatched_px: float, seed: int, json_path: Path | None, quiet: bool, **kwargs) -> None:
+    """Label real photographs for training, with no depth and no poses: reconstruct each PHOTOS
+    folder with our keypoints (imp reconstruct), then turn the model's tracks into matches and
+    unmatched keypoints, and its cameras into poses (module impcli.datasets.sfm).
+
+    \b
+    Example (every scene of a collection, one cache each, then train on them):
+      imp data sfm photos/* --out cache/sfm
+      imp train --data cache/sfm/buddha --data cache/sfm/sceaux --data cache/train --init weights/imp_rootsift.pt --out runs/ft
+    """
+    from rich.table import Table
+
+    from .. import ImpError
+    from ..datasets.sfm import build_sfm_cache
+    from ..io.results import write_json_atomic
+    from ..reconstruction.pairs import list_images
+    from .batch import _progress, _RichStages
+    from .common import build_matcher, pop_matcher_options, stdout_console
+
+    names = [folder.resolve().name for folder in photos]
+    if len(set(names)) != len(names):
+        raise ImpError("two photo folders share a name; their caches would collide under --out")
+    work_root = work_dir or out_dir / ".sfm"
+    matcher = build_matcher(pop_matcher_options(kwargs))
+    reports, failures = [], {}
+    for folder, name in zip(photos, names):
+        try:
+            spec = pairs if pairs != "auto" else _auto_pairs(len(list_images(folder)))
+            with _progress(quiet) as bars:
+                report = build_sfm_cache(folder, out_dir / name, work_root / name, matcher, pairs=spec,
+                                         max_pairs=max_pairs, min_shared=min_shared, seed=seed, match_px=match_px,
+                                         unmatched_px=unmatched_px, progress=_RichStages(bars))
+        except (ImpError, OSError) as exc:  # a folder with no model or no pairs must not stop the others
+            failures[name] = str(exc).splitlines()[0]
+            stderr_console(quiet).print(f"{name}: {failures[name]}")
+            continue
+        reports.append(report)
+    table = Table(title="labelled pairs per photo folder (matches and unmatched: mean per pair)")
+    for header in ("scene", "images", "registered", "3D points", "pairs", "matches", "unmatched", "recon. s",
+                   "label s"):
+        table.add_column(header)
+    for r in reports:
+        table.add_row(r.scene, str(r.images), str(r.registered), f"{r.points:,}", f"{r.pairs} of {r.candidate_pairs}",
+                      f"{r.matches_per_pair:.0f}", f"{r.unmatched_per_pair:.0f}", f"{r.reconstruct_s:.0f}",
+                      f"{r.label_s:.1f}")
+    console = stdout_console()
+    if not console.is_terminal:
+        console.width = 160  # piped into a log: no column squeezed to 80
+    console.print(table)
+    if json_path:
+        write_json_atomic(json_path, {"scenes": [r.to_dict() for r in reports], "failed": failures})
+    if failures:
+        from .common import EXIT_PARTIAL
+
+        raise SystemExit(EXIT_PARTIAL)
