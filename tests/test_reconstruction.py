@@ -69,6 +69,7 @@ def test_outputs_binary_text_and_summary(run):
     for name in ("cameras.bin", "images.bin", "points3D.bin"):
         assert (out / "model" / name).is_file()
     assert "PINHOLE" in (out / "model-text" / "cameras.txt").read_text()
+    assert (out / "topview.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["registered"] == 5 and summary["cameras"] == 1 and summary["pairs"] == 10
     assert summary["points"] == result.mapping.points > 100
@@ -170,3 +171,39 @@ def test_eval_sfm_table(run, tmp_path):
     assert "5 / 5" in result.output and "AUC @1 / 2 / 5 deg" in result.output
     (row,) = json.loads((tmp_path / "r.json").read_text())["sfm"]
     assert row["method"] == "eimp" and row["registered"] == 5 and row["auc"]["5"] > 0.9
+
+
+def test_global_mapper_on_the_same_database(run, tmp_path):
+    out, _, _ = run
+    result = map_database(out / "database.db", SCENE / "images", tmp_path,
+                          MapperOptions(mapper="global", refine_intrinsics=False, threads=1))
+    assert result.registered == 5 and result.points > 100
+    assert (tmp_path / "model" / "images.bin").is_file()
+
+
+def test_retrieval_pairs_reuse_the_cache_and_keep_the_verified_pairs(run, tmp_path):
+    import shutil
+
+    from impcli.reconstruction import retrieval_recall, verified_inliers
+
+    out, _, _ = run
+    for name in ("features.h5", "matches.h5"):
+        shutil.copy(out / name, tmp_path / name)
+    stages = Stages()
+    result = reconstruct(SCENE / "images", tmp_path, MATCHER, pairs="retrieval:2", cameras=CameraOptions(known=_known()),
+                         mapper=MapperOptions(threads=1), progress=stages)
+    assert 5 <= len(result.pairs) < 10 and ("features", 0) in stages.stages
+    assert result.mapping.registered == 5
+    # The exhaustive run's matches say which pairs really overlap; retrieval keeps most of them.
+    assert retrieval_recall(result.pairs, verified_inliers(out / "matches.h5"), min_inliers=50) >= 0.6
+
+
+def test_cached_matches_with_other_intrinsics_are_refused(run, tmp_path):
+    import shutil
+
+    out, _, _ = run
+    for name in ("features.h5", "matches.h5"):
+        shutil.copy(out / name, tmp_path / name)
+    with pytest.raises(ImpError, match="other intrinsics"):
+        reconstruct(SCENE / "images", tmp_path, MATCHER, cameras=CameraOptions(use_exif=False),
+                    mapper=MapperOptions(threads=1))

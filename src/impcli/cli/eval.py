@@ -30,6 +30,8 @@ from .common import matcher_options
               "(methods imp, eimp, colmap; default all three) and score the cameras.")
 @click.option("--sfm-out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="With --sfm: keep the models under this folder (scene/method); a rerun reuses its matches.")
+@click.option("--sfm-intrinsics", type=click.Choice(["known", "estimated"]), default="known", show_default=True,
+              help="With --sfm: give every method the true intrinsics (fixed), or none (estimated, refined).")
 @click.pass_context
 def eval_command(
     ctx: click.Context,
@@ -44,6 +46,7 @@ def eval_command(
     quiet: bool,
     sfm: bool,
     sfm_out: Path | None,
+    sfm_intrinsics: str,
 ) -> None:
     """Evaluate matchers on SETDIR folders, each holding images and a pairs.txt with ground truth.
 
@@ -64,7 +67,8 @@ def eval_command(
         default_methods = ctx.get_parameter_source("methods") == click.core.ParameterSource.DEFAULT
         matcher = dict(features=features, max_keypoints=max_keypoints, resize=resize or None, device=device,
                        weights=weights)
-        run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, json_path, console, quiet)
+        run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, sfm_intrinsics, json_path,
+                console, quiet)
         return
     options = dict(methods=methods, features=features, max_keypoints=max_keypoints, resize=resize or None,
                    device=device, weights=weights)

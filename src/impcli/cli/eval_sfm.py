@@ -10,7 +10,7 @@ import click
 from .. import ImpError
 
 
-def run_sfm(scenes: list[Path], methods: str | None, matcher: dict[str, Any], out: Path | None,
+def run_sfm(scenes: list[Path], methods: str | None, matcher: dict[str, Any], out: Path | None, intrinsics: str,
             json_path: Path | None, console: Any, quiet: bool) -> None:
     """Reconstruct and score every scene with every method, print the tables, write the JSON."""
     from ..io.results import write_json_atomic
@@ -23,7 +23,7 @@ def run_sfm(scenes: list[Path], methods: str | None, matcher: dict[str, Any], ou
             if not quiet:
                 console.print(f"{scene}: {method} ...")
 
-        rows = evaluate_sfm(scenes, chosen, matcher=matcher, out=out, on_start=started)
+        rows = evaluate_sfm(scenes, chosen, matcher=matcher, out=out, intrinsics=intrinsics, on_start=started)
         if json_path is not None:
             write_json_atomic(json_path, {"sfm": [row.to_dict() for row in rows]})
     except ImpError as exc:

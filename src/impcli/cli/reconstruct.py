@@ -27,9 +27,10 @@ image with the N after it in name order), retrieval:K (each image with its K mos
 similar, by VLAD on its own features), or a pairs file ('name0 name1' lines).
 
 \b
-Writes DIR/model (COLMAP binary), DIR/model-text, DIR/summary.json, DIR/pairs.txt,
-and the batch files DIR/features.h5, DIR/matches.h5, DIR/database.db. Rerunning the
-same command reuses the features and matches already done.
+Writes DIR/model (COLMAP binary), DIR/model-text, DIR/summary.json, DIR/topview.png
+(cameras and points from above), DIR/pairs.txt, and the batch files DIR/features.h5,
+DIR/matches.h5 (hloc's layout) and DIR/database.db. Rerunning the same command reuses
+the features and matches already done.
 """
 
 
@@ -87,4 +88,5 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
         console.print(f"unregistered: {', '.join(m.unregistered)}")
     for name, reason in run.failed_images.items():
         console.print(f"failed: {name}: {reason}")
-    console.print(f"model: {m.model_dir} (text: {m.text_dir}), summary: {out_dir / 'summary.json'}")
+    console.print(f"model: {m.model_dir} (text: {m.text_dir}), summary: {out_dir / 'summary.json'}, "
+                  f"top view: {out_dir / 'topview.png'}")

@@ -1,9 +1,10 @@
 """`imp eval --sfm`: reconstruct scene folders with each method and score them against the truth.
 
 A scene folder holds `images/` and `cameras.txt` (`name fx fy cx cy R(9) t(3)`,
-world-to-camera, as :func:`impcli.datasets.scenes.read_cameras` reads it). Every method is
-given the true intrinsics, one shared camera where all images share them, and the same
-mapper; the methods differ in features and matching only. Methods: `imp` and `eimp` (our
+world-to-camera, as :func:`impcli.datasets.scenes.read_cameras` reads it). Every method gets
+the same cameras (the true intrinsics, kept fixed, or with ``intrinsics="estimated"`` none:
+COLMAP's guess, refined; one shared camera where all images agree) and the same mapper; the
+methods differ in features and matching only. Methods: `imp` and `eimp` (our
 pipeline, :func:`.pipeline.reconstruct`) and `colmap` (:mod:`.colmap_baseline`).
 """
 
@@ -23,6 +24,8 @@ from .pipeline import CameraOptions, ReconstructionRun, reconstruct
 from .scoring import AUC_THRESHOLDS_DEG, CameraPose, ReconstructionScore, score_reconstruction
 
 SFM_METHODS = ("imp", "eimp", "colmap")
+#: Where the cameras' intrinsics come from in an SfM evaluation.
+SFM_INTRINSICS = ("known", "estimated")
 
 
 @dataclass
@@ -79,15 +82,17 @@ def run_method(method: str, images: Path, out: Path, cameras: CameraOptions, map
 def evaluate_sfm(scenes: Sequence[str | Path], methods: Sequence[str] = SFM_METHODS, *,
                  matcher: Mapping[str, Any] | None = None, pairs: str = "exhaustive",
                  mapper: MapperOptions = MapperOptions(), out: str | Path | None = None,
-                 on_start: Callable[[str, str], None] | None = None, progress: Any = None) -> list[SfmRow]:
+                 intrinsics: str = "known", on_start: Callable[[str, str], None] | None = None, progress: Any = None) -> list[SfmRow]:
     """Rows for every scene and method; models go under OUT/scene/method (a temporary folder
     when OUT is None). A method that reconstructs nothing gets a row with its error."""
+    if intrinsics not in SFM_INTRINSICS:
+        raise ImpError(f"intrinsics must be one of {', '.join(SFM_INTRINSICS)}, got {intrinsics!r}")
     rows: list[SfmRow] = []
     with tempfile.TemporaryDirectory(prefix="imp-sfm-") as scratch:
         root = Path(out) if out is not None else Path(scratch)
         for scene in map(Path, scenes):
-            truth, intrinsics = read_truth(scene)
-            cameras = CameraOptions(mode="auto", known=intrinsics)
+            truth, true_K = read_truth(scene)
+            cameras = CameraOptions(mode="auto", known=true_K if intrinsics == "known" else None)
             for method in methods:
                 if on_start:
                     on_start(scene.name, method)

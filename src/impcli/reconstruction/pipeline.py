@@ -8,7 +8,7 @@ Stages, each timed and reported to a `Progress` (the batch engine's protocol):
 4. the COLMAP database OUT/database.db (batch export) with the cameras assigned here;
 5. mapping (:func:`.mapping.map_database`) -> OUT/model, OUT/model-text;
 
-and OUT/summary.json. A rerun after an interrupt skips the images and pairs already done;
+and OUT/summary.json, OUT/topview.png (cameras and points from above, :mod:`.topview`). A rerun after an interrupt skips the images and pairs already done;
 the database and the model are rebuilt (seconds, against minutes of matching).
 """
 
@@ -32,8 +32,9 @@ from ..io.results import write_json_atomic
 from .cameras import CameraPrior, assign_cameras, camera_priors, shares_camera
 from .mapping import MapperOptions, MappingResult, import_pycolmap, map_database
 from .pairs import Pair, PairsSpec, list_images, make_pairs, parse_pairs_spec
+from .topview import write_top_view
 
-DATABASE_FILE, PAIRS_FILE, SUMMARY_FILE = "database.db", "pairs.txt", "summary.json"
+DATABASE_FILE, PAIRS_FILE, SUMMARY_FILE, TOP_VIEW_FILE = "database.db", "pairs.txt", "summary.json", "topview.png"
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,24 @@ def _entries(pairs: list[Pair], priors: Mapping[str, CameraPrior]) -> list[PairE
     return entries
 
 
+def _same_K(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.allclose(a, b))
+
+
+def check_cached_intrinsics(matches: Path, entries: list[PairEntry]) -> None:
+    """Refuse a matches.h5 whose finished pairs were matched with other intrinsics: the batch
+    engine would skip them, and their E, R, t would belong to other cameras."""
+    if not matches.is_file():
+        return
+    store = MatchStore.open(matches)
+    for entry in entries:
+        if store.is_complete(entry.name0, entry.name1):
+            stored = store.read(entry.name0, entry.name1)
+            if not (_same_K(stored["K0"], entry.K0) and _same_K(stored["K1"], entry.K1)):
+                raise ImpError(f"{matches} holds matches made with other intrinsics ({entry.name0} {entry.name1}); "
+                               "use another output folder or delete the file")
+
+
 def _write_pairs(path: Path, pairs: list[Pair]) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
@@ -150,6 +169,7 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
 
     start = time.perf_counter()
     entries = _entries(chosen, priors)
+    check_cached_intrinsics(out / MATCHES_FILE, entries)
     matches = match(entries, features, out, matcher, images=folder, progress=progress, counts=counts)
     clock.stage("matching", start)
 
@@ -170,6 +190,7 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     result.unregistered = [name for name in names if name not in result.poses]
     result.images = len(names)
 
+    write_top_view(result.model_dir, out / TOP_VIEW_FILE)
     run = ReconstructionRun(result, chosen, written, dict(counts.bad_images), counts.failed, clock.times)
     write_json_atomic(out / SUMMARY_FILE, run.to_dict())
     return run
@@ -181,5 +202,5 @@ def verified_inliers(matches: str | os.PathLike[str]) -> dict[Pair, int]:
     return {(a, b): int(np.count_nonzero(store.read(a, b)["inliers"])) for a, b in store.pairs()}
 
 
-__all__ = ["CameraOptions", "DATABASE_FILE", "FEATURES_FILE", "MATCHES_FILE", "PAIRS_FILE", "SUMMARY_FILE",
+__all__ = ["CameraOptions", "DATABASE_FILE", "FEATURES_FILE", "MATCHES_FILE", "PAIRS_FILE", "SUMMARY_FILE", "TOP_VIEW_FILE",
            "ReconstructionRun", "reconstruct", "verified_inliers"]
