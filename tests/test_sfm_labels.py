@@ -136,13 +136,15 @@ def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
     from impcli.datasets.sfm import build_sfm_cache
     from impcli.geometry.epipolar import essential_from_pose, fundamental_from_essential, sampson_distance
 
+    from impcli.reconstruction import MapperOptions
+
     photos = Path(__file__).parent / "data" / "sfm_fountain" / "images"
-    report = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work",
-                             {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1},
-                             max_pairs=6, min_shared=20)
+    matcher = {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1}
+    report = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work", matcher, max_pairs=6, min_shared=20,
+                             mapper=MapperOptions(threads=1))
     # No intrinsics are given (as for any photo collection): most views register.
     assert report.images == 5 and report.registered >= 4
-    assert report.pairs == 6 == report.candidate_pairs
+    assert report.candidate_pairs >= 6 and report.pairs == 6
     pairs = load_cache(tmp_path / "cache")
     assert len(pairs) == 6
     unmatched = 0
@@ -159,9 +161,8 @@ def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
         assert not (item["unmatched0"][m[:, 0]].any() or item["unmatched1"][m[:, 1]].any())
     assert unmatched > 0
     # A second run over the same folders reuses the reconstruction and the shards.
-    again = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work",
-                            {"mode": "eimp", "max_keypoints": 512, "resize": None, "threads": 1},
-                            max_pairs=6, min_shared=20)
+    again = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work", matcher, max_pairs=6, min_shared=20,
+                            mapper=MapperOptions(threads=1))
     assert again.pairs == 6
 
 

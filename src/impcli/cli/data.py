@@ -187,6 +187,7 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     from .. import ImpError
     from ..datasets.sfm import build_sfm_cache
     from ..io.results import write_json_atomic
+    from ..reconstruction import MapperOptions
     from ..reconstruction.pairs import list_images
     from .batch import _progress, _RichStages
     from .common import build_matcher, pop_matcher_options, stdout_console
@@ -196,6 +197,8 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
         raise ImpError("two photo folders share a name; their caches would collide under --out")
     work_root = work_dir or out_dir / ".sfm"
     matcher = build_matcher(pop_matcher_options(kwargs))
+    # --threads bounds the mapper too (and one thread makes its models reproducible).
+    mapper = MapperOptions(threads=matcher.options.threads or -1)
     reports, failures = [], {}
     for folder, name in zip(photos, names):
         try:
@@ -203,7 +206,8 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
             with _progress(quiet) as bars:
                 report = build_sfm_cache(folder, out_dir / name, work_root / name, matcher, pairs=spec,
                                          max_pairs=max_pairs, min_shared=min_shared, seed=seed, match_px=match_px,
-                                         unmatched_px=unmatched_px, progress=_RichStages(bars))
+                                         unmatched_px=unmatched_px, mapper=mapper,
+                                         progress=_RichStages(bars))
         except (ImpError, OSError) as exc:  # a folder with no model or no pairs must not stop the others
             failures[name] = str(exc).splitlines()[0]
             stderr_console(quiet).print(f"{name}: {failures[name]}")

@@ -307,22 +307,24 @@ class SfmSceneReport:
 
 def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, matcher: Any = None, *,
                     pairs: str = "exhaustive", max_pairs: int = 400, min_shared: int = 30, seed: int = 0,
-                    match_px: float = 3.0, unmatched_px: float = 8.0, progress: Any = None) -> SfmSceneReport:
+                    match_px: float = 3.0, unmatched_px: float = 8.0, mapper: Any = None,
+                    progress: Any = None) -> SfmSceneReport:
     """Reconstruct a photo folder (in `work`, resumable) and write its labelled pairs to `cache`.
 
     `matcher`: a Matcher, MatcherOptions or keyword arguments for one; its features are the
     cache's features (extracted once, for the reconstruction and the labels alike).
+    `mapper`: reconstruction.MapperOptions (one thread makes the model reproducible).
     """
     import time
 
     from ..batch import FEATURES_FILE, FeatureStore
-    from ..reconstruction import reconstruct
+    from ..reconstruction import MapperOptions, reconstruct
     from ..reconstruction.mapping import import_pycolmap
 
     pycolmap = import_pycolmap()
     photos, work = Path(photos), Path(work)
     start = time.perf_counter()
-    run = reconstruct(photos, work, matcher, pairs=pairs, progress=progress)
+    run = reconstruct(photos, work, matcher, pairs=pairs, mapper=mapper or MapperOptions(), progress=progress)
     reconstruct_s = time.perf_counter() - start
 
     start = time.perf_counter()
