@@ -144,7 +144,9 @@ class Matcher:
         elif g.F is None:
             flags.append("no_geometry" if not g.flag else f"no_geometry:{g.flag}")
         elif g.flag:
-            flags.append(g.flag)  # "essential_<reason>": E failed, F is the direct estimate
+            # "essential_<reason>": E failed, F is the direct estimate. (A degenerate pair says
+            # why instead: its E fails because of the degeneracy.)
+            flags.append(g.flag)
         inliers = g.inliers  # all False when no model fitted
         return MatchResult(
             keypoints0=feats0.keypoints,
