@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import click
 
 from .common import stdout_console, user_errors
@@ -52,7 +54,10 @@ def validate_command(weights: str, val_dir: str, num_pairs: int, threads: int | 
                           **matcher_options)
     if json_path:
         write_json(report, json_path)
+    # As imp eval: piped output (logs, CI) would otherwise be cut at 80 columns.
     console = stdout_console()
+    if not sys.stdout.isatty():
+        console.width = 160
     print_report(report, console)
     summary = report.sets[0].summaries[0]
     if summary.precision_per_block is not None:
