@@ -11,7 +11,8 @@ from typing import Any
 
 import click
 
-from .common import matcher_options, parse_intrinsics, pop_matcher_options, stdout_console, user_errors
+from .common import (EXIT_INTERRUPTED, fail, matcher_options, parse_intrinsics, pop_matcher_options, stdout_console,
+                     user_errors)
 
 EXAMPLES = """
 \b
@@ -61,7 +62,7 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
     from ..batch import output_lock
     from ..reconstruction import CameraOptions, MapperOptions, reconstruct
     from ..reconstruction.cameras import read_intrinsics_file
-    from .batch import _progress, _RichStages
+    from .batch import _progress, _RichStages, _sigterm_as_interrupt
     from .common import build_matcher
 
     cameras = CameraOptions(
@@ -73,9 +74,13 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
     out_dir.mkdir(parents=True, exist_ok=True)
     with output_lock(out_dir):
         matcher = build_matcher(pop_matcher_options(kwargs))
-        with _progress(quiet) as bars:
-            run = reconstruct(images, out_dir, matcher, pairs=pairs, cameras=cameras, mapper=mapping,
-                              progress=_RichStages(bars))
+        try:
+            with _sigterm_as_interrupt(), _progress(quiet) as bars:
+                run = reconstruct(images, out_dir, matcher, pairs=pairs, cameras=cameras, mapper=mapping,
+                                  progress=_RichStages(bars))
+        except KeyboardInterrupt:
+            fail("interrupted; rerun the same command to resume from the features and matches done",
+                 EXIT_INTERRUPTED)
     if quiet:
         return
     m, console = run.mapping, stdout_console()

@@ -24,7 +24,8 @@ from PIL import Image
 
 from .. import ImpError
 from ..geometry.pose import intrinsics_from_array
-from ..io.colmap import ColmapImage, _camera, import_pycolmap
+from ..io.colmap import ColmapImage, _camera
+from .mapping import import_pycolmap
 
 #: Camera modes: `auto` shares one camera when every image has the same size and focal prior.
 CAMERA_MODES = ("auto", "shared", "per-image")

@@ -13,7 +13,6 @@ import os
 import time
 from pathlib import Path
 
-from .. import ImpError
 from ..io.results import write_json_atomic
 from .cameras import assign_cameras, camera_priors, shares_camera
 from .mapping import MapperOptions, import_pycolmap, map_database, quiet_logs
@@ -64,8 +63,6 @@ def colmap_reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[st
     times["mapping"] = result.time_s
     result.unregistered = [name for name in names if name not in result.poses]
     result.images = len(names)
-    if not result.poses:
-        raise ImpError("COLMAP registered no image")
     run = ReconstructionRun(result, exhaustive_pairs(names), written, {}, 0, times)
     write_json_atomic(out / SUMMARY_FILE, run.to_dict())
     return run

@@ -28,12 +28,15 @@ MODEL_DIR, MODEL_TEXT_DIR = "model", "model-text"
 
 
 def import_pycolmap() -> Any:
-    """pycolmap, or an ImpError naming the extra to install."""
+    """pycolmap (4.0 or newer, checked by the database writer's import), or an ImpError
+    naming the extra to install."""
+    from ..io.colmap import import_pycolmap as import_checked
+
     try:
-        import pycolmap
+        import pycolmap  # noqa: F401 - only to tell a missing package from an old one
     except ImportError:
         raise ImpError('reconstruction needs pycolmap: pip install -e ".[colmap]" (or pip install "impcli[colmap]")') from None
-    return pycolmap
+    return import_checked()
 
 
 @contextlib.contextmanager
