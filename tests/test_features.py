@@ -369,7 +369,7 @@ def test_lookup_order(tmp_path: Path, no_weights_anywhere: tuple[Path, Path], mo
 
 
 def test_registry_lists_and_builds_extractors() -> None:
-    assert set(EXTRACTORS) == {"rootsift", "superpoint"}
+    assert set(EXTRACTORS) == {"rootsift", "superpoint", "aliked"}
     extractor = get_extractor("RootSIFT", max_keypoints=10)
     assert isinstance(extractor, RootSIFT)
     assert extractor.name == "rootsift" and extractor.descriptor_dim == 128
