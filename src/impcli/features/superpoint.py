@@ -19,6 +19,7 @@ from torch import nn
 
 from .. import ImpError
 from ..io.images import LoadedImage
+from ..safe_torch import load_tensors
 from ..weights import resolve_weights
 from .base import Features, check_max_keypoints, rank_keypoints
 
@@ -89,11 +90,7 @@ class SuperPointNet(nn.Module):
 
 def load_superpoint_net(path: str | os.PathLike[str]) -> SuperPointNet:
     """A SuperPointNet with the weights in `path` (superpoint_v1.pth layout); ImpError if unusable."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch.load raises many types for a bad file
-        first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ImpError(f"cannot read SuperPoint weights {path}: {first_line}") from None
+    state = load_tensors(path, "SuperPoint weights")
     if not isinstance(state, Mapping):
         raise ImpError(f"SuperPoint weights {path} hold a {type(state).__name__}, not a state dict")
     net = SuperPointNet()
