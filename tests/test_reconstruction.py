@@ -207,3 +207,18 @@ def test_cached_matches_with_other_intrinsics_are_refused(run, tmp_path):
     with pytest.raises(ImpError, match="other intrinsics"):
         reconstruct(SCENE / "images", tmp_path, MATCHER, cameras=CameraOptions(use_exif=False),
                     mapper=MapperOptions(threads=1))
+
+
+def test_a_corrupt_image_is_listed_not_fatal(run, tmp_path):
+    import shutil
+
+    out, _, _ = run
+    images = tmp_path / "images"
+    shutil.copytree(SCENE / "images", images)
+    (images / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    for name in ("features.h5", "matches.h5"):
+        shutil.copy(out / name, tmp_path / name)
+    result = reconstruct(images, tmp_path, MATCHER, cameras=CameraOptions(known=_known()), mapper=MapperOptions(threads=1))
+    assert list(result.failed_images) == ["broken.jpg"] and result.mapping.registered == 5
+    assert result.mapping.unregistered == ["broken.jpg"]
+    assert json.loads((tmp_path / "summary.json").read_text())["failed_images"].keys() == {"broken.jpg"}

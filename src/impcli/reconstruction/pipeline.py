@@ -144,8 +144,6 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     names = list_images(folder)
     out.mkdir(parents=True, exist_ok=True)
     clock = _Clock()
-    priors = camera_priors(folder, names, K=cameras.K, known=cameras.known, use_exif=cameras.use_exif)
-    shared = shares_camera(cameras.mode, priors)
     matcher = as_matcher(matcher)
     counts = BatchCounts()
 
@@ -153,6 +151,12 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     features = extract(folder, names, out, matcher, progress=progress, counts=counts)
     clock.stage("features", start)
     usable = [name for name in names if name not in counts.bad_images]
+    if len(usable) < 2:
+        raise ImpError(f"no reconstruction: {len(usable)} of {len(names)} images could be read "
+                       f"({'; '.join(f'{n}: {r}' for n, r in list(counts.bad_images.items())[:3])})")
+    # Priors read the files' headers: only images that loaded, so a corrupt one stays a listed failure.
+    priors = camera_priors(folder, usable, K=cameras.K, known=cameras.known, use_exif=cameras.use_exif)
+    shared = shares_camera(cameras.mode, priors)
 
     start = time.perf_counter()
     _one_step(progress, "pairs", str(spec))
