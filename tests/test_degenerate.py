@@ -150,8 +150,10 @@ def test_imp_match_against_the_180_degree_rotation_is_flagged(herzjesu, tmp_path
     rotated = tmp_path / "rotated.png"
     Image.open(herzjesu[0]).rotate(180).save(rotated)
     _, data = match_json(herzjesu[0], rotated, tmp_path)
-    assert f"degenerate:{RANK_ONE_F}" in data["flags"] and data["F"] is None
-    assert "rank 1" in data["reasons"][f"degenerate:{RANK_ONE_F}"]
+    # An image rotated in its plane is a homography: F is one of a family that fits, flagged.
+    # (Its F in pixels looks rank 1, s2 / s1 ~ 6e-4, but so does every F in pixels.)
+    assert f"degenerate:{HOMOGRAPHY}" in data["flags"]
+    assert "homography explains" in data["reasons"][f"degenerate:{HOMOGRAPHY}"]
     _, data = match_json(herzjesu[0], rotated, tmp_path, "--focal", "500")
     assert f"degenerate:{PURE_ROTATION}" in data["flags"] and data["t"] is None and data["R"] is not None
     assert abs(np.degrees(np.arccos((np.trace(np.array(data["R"])) - 1) / 2)) - 180) < 2
@@ -160,3 +162,24 @@ def test_imp_match_against_the_180_degree_rotation_is_flagged(herzjesu, tmp_path
 def test_a_real_pair_has_no_degeneracy_flag(herzjesu, tmp_path):
     _, data = match_json(*herzjesu, tmp_path, "--focal", "575")
     assert not [f for f in data["flags"] if f.startswith("degenerate")] and data["F"] is not None
+
+
+def test_rank_one_is_judged_on_the_normalised_F():
+    """A sound F has s2 / s1 ~ 1e-5 in pixels; only the normalised F tells a rank-1 one apart."""
+    from impcli.robust.degeneracy import _normalized_F, diagnose
+
+    R, t = rotation([0.3, 1, 0.1], 10), np.array([-1.0, 0.1, 0.2])
+    x0, x1 = scene(R, t, noise=0.0, seed=5)
+    E = np.cross(np.eye(3), t / np.linalg.norm(t)) @ R  # [t]x R
+    F = np.linalg.inv(K).T @ E @ np.linalg.inv(K)
+    raw = np.linalg.svd(F, compute_uv=False)
+    normalised = np.linalg.svd(_normalized_F(F, x0, x1), compute_uv=False)
+    # 1e-2 here at f = 500 px; 1e-4 to 1e-6 on real photos (f ~ 1000+ px), where a test on the
+    # pixel F flagged sound pairs as rank 1.
+    assert raw[1] / raw[0] < 0.02 and normalised[1] / normalised[0] > 0.1
+    sound = backend.TwoViewGeometry(inliers=np.ones(len(x0), bool), F=F)
+    assert diagnose(x0, x1, sound, THRESHOLD) is None
+    u, _, vt = np.linalg.svd(F)
+    rank_one = backend.TwoViewGeometry(inliers=np.ones(len(x0), bool), F=np.outer(u[:, 0], vt[0]))
+    degeneracy = diagnose(x0, x1, rank_one, THRESHOLD)
+    assert degeneracy is not None and degeneracy.flag == RANK_ONE_F and degeneracy.drops == ("F",)

@@ -36,8 +36,8 @@ PURE_ROTATION = "pure_rotation"
 HOMOGRAPHY = "homography"
 PLANAR = "planar"
 
-#: s2 / s1 of F below this: a rank-1 matrix up to rounding and noise. A real F of a 1000 px
-#: image pair has s2 / s1 well above 1e-2 after normalisation; the 180-degree case is ~1e-6.
+#: s2 / s1 of the normalised F (see _normalized_F) below this: a rank-1 matrix up to rounding
+#: and noise.
 RANK_RATIO = 1e-3
 #: The share of the inliers a homography (or the rotation alone) must explain. High, because
 #: a real scene has most matches on a few planes; only near-total agreement is degenerate.
@@ -64,6 +64,26 @@ def _transfer_error(H: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray
         proj = h[:, :2] / h[:, 2:3]
     err = np.linalg.norm(proj - x1, axis=1)
     return np.where(np.isfinite(err), err, np.inf)
+
+
+def _hartley(points: np.ndarray) -> np.ndarray:
+    """The similarity that moves points to their centroid and a mean distance of sqrt(2)."""
+    centre = points.mean(0)
+    spread = float(np.linalg.norm(points - centre, axis=1).mean()) or 1.0
+    k = np.sqrt(2.0) / spread
+    return np.array([[k, 0.0, -k * centre[0]], [0.0, k, -k * centre[1]], [0.0, 0.0, 1.0]])
+
+
+def _normalized_F(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """F for Hartley-normalised coordinates of its inliers.
+
+    In pixels the singular values of F are scaled by the image size squared: a sound F of a
+    1000 px pair has s2 / s1 around 1e-4 to 1e-6. Only after normalisation does a small ratio
+    mean that the epipolar lines coincide (0.2 to 0.95 for real pairs; ~1e-6 for an image
+    against its 180-degree rotation).
+    """
+    T0, T1 = _hartley(p0), _hartley(p1)
+    return np.linalg.inv(T1).T @ np.asarray(F, np.float64) @ np.linalg.inv(T0)
 
 
 def _rotation_of(H: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
@@ -108,7 +128,7 @@ def diagnose(x0: np.ndarray, x1: np.ndarray, geometry: TwoViewGeometry, threshol
             return Degeneracy(PLANAR, f"a homography explains {100 * explained:.0f}% of the inliers: they lie on "
                                       "one plane, and E may be the plane's mirror solution", ())
     if geometry.E is None:
-        s = np.linalg.svd(geometry.F, compute_uv=False)
+        s = np.linalg.svd(_normalized_F(geometry.F, p0, p1), compute_uv=False)
         if s[1] <= RANK_RATIO * s[0]:
             return Degeneracy(RANK_ONE_F, f"F is nearly rank 1 (s2/s1 = {s[1] / s[0]:.1e}): all its epipolar lines "
                                           "coincide", ("F",))
