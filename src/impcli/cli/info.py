@@ -98,6 +98,14 @@ def collect() -> dict[str, Any]:
     }
 
 
+def _relative_to_cwd(value: Any) -> Any:
+    """A path under the working directory, relative to it (the table; --json keeps it absolute)."""
+    import os
+
+    prefix = os.getcwd().rstrip(os.sep) + os.sep
+    return value[len(prefix):] if isinstance(value, str) and value.startswith(prefix) else value
+
+
 @click.command(short_help="Versions, threads, CUDA and weight files found.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @user_errors
@@ -114,5 +122,5 @@ def info(as_json: bool) -> None:
     for section, values in report.items():
         console.print(section)
         for key, value in values.items():
-            shown = ", ".join(value) if isinstance(value, list) else value
+            shown = ", ".join(value) if isinstance(value, list) else _relative_to_cwd(value)
             console.print(f"  {key:<{width}}  {'-' if shown in (None, '') else shown}")
