@@ -13,11 +13,13 @@ flag and a sentence for the user:
   every inlier lies on one plane. E is still determined up to the plane's two-fold
   ambiguity, so the estimate is kept and only flagged.
 * ``rank_one_F``: F's second singular value vanishes; its epipolar lines all coincide, so it
-  is no fundamental matrix (an image against its 180-degree rotation). F is dropped.
+  is no fundamental matrix. Judged on the F of Hartley-normalised inliers: in pixels every
+  sound F looks nearly rank 1. F is dropped.
 * ``homography``: without intrinsics, a homography explains F's inliers as well as F does:
-  a pure rotation or a planar scene, which pixels alone cannot tell apart. F is one of a
-  family that fits equally well, but a planar scene (a facade) is common and its matches
-  and inliers are right, so F is kept and only flagged.
+  a pure rotation or a planar scene (an image against its 180-degree rotation, say), which
+  pixels alone cannot tell apart. F is one of a family that fits equally well, but a planar
+  scene (a facade) is common and its matches and inliers are right, so F is kept and only
+  flagged.
 
 The inlier mask is always kept: the matches do agree with the fitted model.
 """
