@@ -159,8 +159,9 @@ def test_imp_match_against_the_180_degree_rotation_is_flagged(herzjesu, tmp_path
     assert abs(np.degrees(np.arccos((np.trace(np.array(data["R"])) - 1) / 2)) - 180) < 2
 
 
-def test_a_real_pair_has_no_degeneracy_flag(herzjesu, tmp_path):
-    _, data = match_json(*herzjesu, tmp_path, "--focal", "575")
+@pytest.mark.parametrize("calibration", [[], ["--focal", "575"]], ids=["uncalibrated", "calibrated"])
+def test_a_real_pair_has_no_degeneracy_flag(herzjesu, tmp_path, calibration):
+    _, data = match_json(*herzjesu, tmp_path, *calibration)
     assert not [f for f in data["flags"] if f.startswith("degenerate")] and data["F"] is not None
 
 
