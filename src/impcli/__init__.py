@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
+from .errors import ImpError
+
 __version__ = "0.1.0"
-
-
-class ImpError(Exception):
-    """An error whose message is meant for the user: one clear line, no traceback."""
 
 
 def __getattr__(name: str):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from . import ImpError
+from .errors import ImpError
 
 
 def resolve_device(name: str) -> torch.device:

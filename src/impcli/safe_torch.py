@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from . import ImpError
+from .errors import ImpError
 
 
 def describe_load_failure(exc: BaseException) -> str:

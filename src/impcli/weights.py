@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from . import ImpError
+from .errors import ImpError
 
 
 def weights_dir() -> Path:

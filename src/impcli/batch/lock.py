@@ -18,7 +18,7 @@ import threading
 from pathlib import Path
 from typing import Iterator
 
-from .. import ImpError
+from ..errors import ImpError
 
 try:
     import fcntl

@@ -14,7 +14,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Iterable, Sequence, Union
 from urllib.parse import quote
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.pairs import PairEntry, read_pairs
 
 #: What the API takes as pairs: a pairs file, or the pairs themselves.

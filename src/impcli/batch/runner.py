@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.pairs import PairEntry
 from ..io.results import write_json_atomic
 from .lock import output_lock

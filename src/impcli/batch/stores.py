@@ -35,7 +35,9 @@ from urllib.parse import quote
 import h5py
 import numpy as np
 
-from .. import ImpError, __version__
+from .. import __version__
+
+from ..errors import ImpError
 from ..features.base import Features
 from ..io.results import to_json
 

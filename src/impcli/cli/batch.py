@@ -119,7 +119,7 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, colmap: str | None,
           quiet: bool, **kwargs: Any) -> None:
     """Match every pair of a pairs file; resumable, with a feature cache."""
-    from .. import ImpError
+    from ..errors import ImpError
     from ..batch import (FAILURES_FILE, FEATURES_FILE, MATCHES_FILE, BatchCounts, as_entries, export_colmap,
                          output_lock, run_batch)
 

@@ -41,7 +41,7 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
     from rich.console import Console
     from rich.table import Table
 
-    from .. import ImpError
+    from ..errors import ImpError
     from ..evaluation.benchmark import default_pair, run_benchmark
     from ..io.results import write_json_atomic
 

@@ -65,7 +65,7 @@ def user_errors(func: F) -> F:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from .. import ImpError
+        from ..errors import ImpError
 
         try:
             return func(*args, **kwargs)
@@ -207,7 +207,7 @@ def build_matcher(options: dict[str, Any] | MatcherOptions) -> "Matcher":
 
 def check_output_path(path: str | None, option: str) -> None:
     """Fail before the work, not after it, when an output file cannot be created."""
-    from .. import ImpError
+    from ..errors import ImpError
 
     if not path:
         return
@@ -231,7 +231,7 @@ def parse_intrinsics(value: str, option: str) -> "np.ndarray":
 
     A value naming an existing file is read as a file; anything else must be numbers.
     """
-    from .. import ImpError
+    from ..errors import ImpError
     from ..geometry.pose import intrinsics_from_string
 
     path = Path(value).expanduser()

@@ -28,7 +28,7 @@ def texture_options(func):
 
 def texture_folder(textures: str | None, procedural: bool) -> str | None:
     """The texture folder to render with, None for procedural textures; ImpError if neither is chosen."""
-    from .. import ImpError
+    from ..errors import ImpError
 
     if textures and procedural:
         raise ImpError("give --textures DIR or --procedural-textures, not both")
@@ -86,7 +86,7 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
     A rerun resumes: shards that exist are kept. The same seeds and textures give the same
     pairs, whatever --workers is.
     """
-    from .. import ImpError
+    from ..errors import ImpError
     from ..datasets.cache import build_cache
     from ..datasets.synthetic import CameraRange
 
@@ -125,7 +125,7 @@ def scenes(source: str, out: str, root: str | None, min_overlap: float, max_over
            feature_weights: str | None, max_keypoints: int, resize: int, quiet: bool) -> None:
     """Build a training cache from real images with depth and poses: a scene folder, or a
     MegaDepth scene_info .npz (module impcli.datasets.scenes describes both layouts)."""
-    from .. import ImpError
+    from ..errors import ImpError
     from ..datasets.scenes import build_scene_cache, read_scene_folder, read_scene_info
 
     path = Path(source)
@@ -184,7 +184,7 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     """
     from rich.table import Table
 
-    from .. import ImpError
+    from ..errors import ImpError
     from ..datasets.sfm import build_sfm_cache
     from ..io.results import write_json_atomic
     from ..reconstruction import MapperOptions

@@ -9,7 +9,7 @@ from typing import Any
 
 import click
 
-from .. import ImpError
+from ..errors import ImpError
 from .common import matcher_options
 
 

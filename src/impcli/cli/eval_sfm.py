@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from .. import ImpError
+from ..errors import ImpError
 
 
 def run_sfm(scenes: list[Path], methods: str | None, matcher: dict[str, Any], out: Path | None, intrinsics: str,

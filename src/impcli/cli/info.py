@@ -21,7 +21,7 @@ def _version(distribution: str) -> str | None:
 
 def _weights(find: Any, *args: Any) -> str:
     """The path a finder resolves to, or 'not found' (its ImpError says where it looked)."""
-    from .. import ImpError
+    from ..errors import ImpError
 
     try:
         return str(find(*args))
@@ -35,7 +35,7 @@ def _matcher_weights(features: str) -> str:
     A file named by $IMPCLI_MATCHER_WEIGHTS is returned for every feature type, so its config
     is read to say which features it was trained on.
     """
-    from .. import ImpError
+    from ..errors import ImpError
     from ..pipeline.matcher import find_matcher_weights
 
     try:

@@ -48,7 +48,7 @@ and F (and the pose where undetermined) is null.
 
 
 def _intrinsics(k0: str | None, k1: str | None, focal: float | None) -> tuple[Any, Any]:
-    from .. import ImpError
+    from ..errors import ImpError
 
     if focal is not None and (k0 or k1):
         raise ImpError("give either --focal or --K0/--K1, not both")
@@ -71,7 +71,7 @@ def _same_file(a: str, b: str) -> bool:
 
 def refuse_overwriting_inputs(outputs: dict[str, str | None], inputs: tuple[str, str]) -> None:
     """ImpError when an output path names an input image (or another output)."""
-    from .. import ImpError
+    from ..errors import ImpError
 
     named = [(option, path) for option, path in outputs.items() if path]
     for option, path in named:

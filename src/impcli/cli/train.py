@@ -80,7 +80,7 @@ def train_command(train_dirs, val_dir, out_dir, generate, generate_val, textures
     )
     import torch
 
-    from .. import ImpError
+    from ..errors import ImpError
     from ..devices import resolve_device
 
     # Textures matter only when pairs are rendered; training on built caches needs none.

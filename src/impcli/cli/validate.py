@@ -12,7 +12,7 @@ from .progress import progress_bar
 
 def _option(text: str) -> tuple[str, object]:
     """KEY=VALUE of --option: a Matcher option with its value parsed as imp eval parses them."""
-    from .. import ImpError
+    from ..errors import ImpError
     from ..evaluation.methods import parse_value
 
     key, sep, value = text.partition("=")

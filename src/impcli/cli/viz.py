@@ -33,7 +33,7 @@ this pair is found by image names) or a file with the 4x4 T_0to1.
 
 def _find_image(path: str | None, index: int, json_path: Path | None, images: str | None) -> Path:
     """Where image `index` of a result is: --images DIR first, then as stored, then beside the JSON."""
-    from .. import ImpError
+    from ..errors import ImpError
 
     if not path:
         raise ImpError(f"the result does not say where image {index} is; pass --images DIR")
@@ -51,7 +51,7 @@ def _find_image(path: str | None, index: int, json_path: Path | None, images: st
 
 
 def _load_display_image(path: Path, size: tuple[int, int]) -> "np.ndarray":
-    from .. import ImpError
+    from ..errors import ImpError
     from ..visualization.plot import load_rgb
 
     try:
@@ -70,7 +70,7 @@ def ground_truth_pose(source: str, names: tuple[str | None, str | None]) -> "np.
     """T_0to1 from a pairs_with_gt file (line of these image names) or a file of 16 numbers."""
     import numpy as np
 
-    from .. import ImpError
+    from ..errors import ImpError
     from ..io.pairs import read_pairs
 
     path = Path(source)
@@ -109,7 +109,7 @@ def titles(result: "MatchResult", pose_errors: tuple[float, float] | None = None
 def figure(result: "MatchResult", json_path: Path | None = None, images: str | None = None,
            gt: str | None = None, iterations: bool = False, epipolar: int = 0) -> "np.ndarray":
     """The plot of a result as an RGB array (the images are read from disk)."""
-    from .. import ImpError
+    from ..errors import ImpError
     from ..geometry.pose import relative_pose_error
     from ..visualization.plot import match_figure
 
@@ -142,7 +142,7 @@ def render(result: "MatchResult", out: str | os.PathLike[str], **options: Any) -
 
 def read_result(path: Path) -> "MatchResult":
     """A MatchResult from a JSON file written by `imp match` or `imp batch --json-dir`."""
-    from .. import ImpError
+    from ..errors import ImpError
     from ..pipeline.result import MatchResult, check_result
 
     if not path.is_file():
@@ -203,7 +203,7 @@ def viz(result_path: str, out: str | None, images: str | None, iterations: bool,
     target = Path(out) if out else path.with_suffix(".png")
     check_output_path(str(target), "--out")
     if target.resolve() == path.resolve() or (target.exists() and os.path.samefile(target, path)):
-        from .. import ImpError
+        from ..errors import ImpError
 
         raise ImpError(f"--out {target} is the result file itself; refusing to overwrite it")
     render(result, target, json_path=path, images=images, gt=gt, iterations=iterations, epipolar=epipolar)

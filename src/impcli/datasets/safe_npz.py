@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 
 #: The globals an object array of arrays, strings, numbers and None needs, and nothing else.
 #: numpy 2 writes ``numpy._core``; files written by numpy 1 say ``numpy.core``.

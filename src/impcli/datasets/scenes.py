@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.pairs import read_pairs
 from .cache import CACHE_VERSION, check_spec, record_from_views, shard_name, write_shard
 from .safe_npz import load_npz

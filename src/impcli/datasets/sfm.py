@@ -28,7 +28,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 
 COLMAP_OFFSET = 0.5
 #: Camera models whose projection `SfmView.project` implements (pycolmap's names).

@@ -129,7 +129,7 @@ def load_extractors(names: list[str] | None, max_keypoints: int = 2048) -> tuple
     `names` None means every registered type, leaving out those whose weights are not found;
     a type named explicitly must be available (ImpError otherwise).
     """
-    from .. import ImpError
+    from ..errors import ImpError
     from ..features import EXTRACTORS, get_extractor
 
     extractors, skipped = {}, {}
@@ -195,7 +195,7 @@ def run_benchmark(
     threads = torch.get_num_threads()
     unknown = [m for m in modes if m not in MODES]
     if unknown:
-        from .. import ImpError
+        from ..errors import ImpError
 
         raise ImpError(f"unknown benchmark modes {unknown}; known: {', '.join(MODES)}")
 

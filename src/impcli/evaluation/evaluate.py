@@ -12,7 +12,9 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Union
 
-from .. import ImpError, __version__
+from .. import __version__
+
+from ..errors import ImpError
 from ..features.base import Features
 from ..models.imp import IMP
 from .methods import (

@@ -16,7 +16,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..devices import resolve_device
 from ..features import get_extractor
 from ..features.base import Features

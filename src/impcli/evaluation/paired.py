@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..geometry.metrics import pose_auc
 
 

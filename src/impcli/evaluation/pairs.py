@@ -18,7 +18,7 @@ from typing import Union
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.pairs import PairEntry
 from ..io.pairs import read_pairs as read_entries
 

@@ -13,7 +13,7 @@ from typing import Any, Union
 from rich.console import Console
 from rich.table import Table
 
-from .. import ImpError
+from ..errors import ImpError
 from .pairs import POSE
 from .scoring import EvalReport, MethodSummary, PairRecord, SetReport
 

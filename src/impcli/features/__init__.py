@@ -11,7 +11,7 @@ import importlib
 import os
 from typing import TYPE_CHECKING
 
-from .. import ImpError
+from ..errors import ImpError
 
 if TYPE_CHECKING:
     from .base import Extractor, Features

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.images import LoadedImage
 from ..weights import resolve_weights
 from .base import Features, check_max_keypoints, rank_keypoints

@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.images import LoadedImage
 
 

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.images import LoadedImage
 from ..safe_torch import load_tensors
 from ..weights import resolve_weights

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 
 
 def _rotation_angle(R: np.ndarray) -> float:

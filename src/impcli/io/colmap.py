@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 
 if TYPE_CHECKING:
     import pycolmap

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageFile, ImageOps
 
-from .. import ImpError
+from ..errors import ImpError
 
 #: Formats we open. Limiting Pillow to these keeps it from "recognising" arbitrary bytes
 #: as one of its rarer formats. PGM/PBM belong to Pillow's PPM plugin.

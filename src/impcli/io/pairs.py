@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
 
 #: Columns of a pairs_with_gt line and of a homography line.

@@ -15,7 +15,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from .. import ImpError
+from ..errors import ImpError
 from ..safe_torch import load_tensors
 from .sinkhorn import log_optimal_transport
 

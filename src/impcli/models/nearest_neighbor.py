@@ -17,7 +17,7 @@ from typing import Union
 import numpy as np
 import torch
 
-from .. import ImpError
+from ..errors import ImpError
 
 DescriptorArray = Union[np.ndarray, torch.Tensor]
 

@@ -10,7 +10,7 @@ from typing import Any, Union
 import numpy as np
 import torch
 
-from .. import ImpError
+from ..errors import ImpError
 from ..devices import resolve_device
 from ..features import get_extractor
 from ..features.base import Features

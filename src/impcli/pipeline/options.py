@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any, Sequence
 
-from .. import ImpError
+from ..errors import ImpError
 from ..features import EXTRACTORS
 
 MODES = ("imp", "eimp")

@@ -122,7 +122,7 @@ def check_result(result: MatchResult) -> None:
     A result read from a file may have been edited or truncated; a plot or an export of it
     must not fail half-way with an IndexError.
     """
-    from .. import ImpError
+    from ..errors import ImpError
 
     for name in ("keypoints0", "keypoints1"):
         points = getattr(result, name)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .. import ImpError
+from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
 from ..io.colmap import ColmapImage, _camera
 from .mapping import import_pycolmap

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .. import ImpError
+from ..errors import ImpError
 from ..datasets.scenes import read_cameras
 from .mapping import MapperOptions
 from .pipeline import CameraOptions, ReconstructionRun, reconstruct

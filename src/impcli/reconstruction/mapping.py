@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from .. import ImpError
+from ..errors import ImpError
 from .scoring import CameraPose
 
 MAPPERS = ("incremental", "global")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..io.pairs import read_pairs
 from .retrieval import DEFAULT_WORDS, global_descriptors, most_similar
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 from ..batch import (FEATURES_FILE, MATCHES_FILE, BatchCounts, FeatureStore, MatchStore, NoProgress, Progress,
                      export_colmap, extract, match)
 from ..batch.runner import MatcherLike, as_matcher

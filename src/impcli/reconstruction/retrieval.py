@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from .. import ImpError
+from ..errors import ImpError
 
 #: Visual words of the vocabulary; VLAD works with few (its residuals carry the detail).
 DEFAULT_WORDS = 64

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from .. import ImpError
+from ..errors import ImpError
 from ..models.imp import IMP, load_weights
 
 

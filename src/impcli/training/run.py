@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from .. import ImpError
+from ..errors import ImpError
 from .trainer import Trainer, TrainConfig, config_dict
 
 

@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .. import ImpError
+from ..errors import ImpError
 from ..devices import resolve_device
 from ..safe_torch import load_tensors
 from ..models.imp import IMP, IMPConfig, load_model, save_model

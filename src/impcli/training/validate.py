@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from .. import ImpError, __version__
+from .. import __version__
+
+from ..errors import ImpError
 from ..evaluation.scoring import EvalReport
 
 #: progress(pairs done, pairs in all)
