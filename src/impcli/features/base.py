@@ -7,8 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import ImpError
-from ..io.images import LoadedImage
+from ..io.images import LoadedImage, positive_int_or_none
 
 
 @dataclass
@@ -57,11 +56,7 @@ class Extractor(Protocol):
 
 def check_max_keypoints(max_keypoints: int | None) -> int | None:
     """Validate a keypoint budget: a positive integer, or None for no limit."""
-    if max_keypoints is None:
-        return None
-    if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or max_keypoints < 1:
-        raise ImpError(f"max_keypoints must be a positive integer or None, not {max_keypoints!r}")
-    return int(max_keypoints)
+    return positive_int_or_none(max_keypoints, "max_keypoints")
 
 
 def rank_keypoints(xy: np.ndarray, scores: np.ndarray, limit: int | None = None) -> np.ndarray:

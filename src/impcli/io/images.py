@@ -85,7 +85,7 @@ def load_image(source: ImageSource, resize: int | None = 1024,
         gray, path, original = _gray_from_array(source, "array"), None, None
     elif isinstance(source, (str, os.PathLike)):
         path = os.fspath(source)
-        gray, original = _gray_from_file(Path(path), target, _check_max_pixels(max_pixels))
+        gray, original = _gray_from_file(Path(path), target, positive_int_or_none(max_pixels, "max_pixels"))
     else:
         raise ImpError(f"cannot load an image from a {type(source).__name__}; give a path or a numpy array")
     return _resized(gray, target, path, original)
@@ -100,12 +100,14 @@ def _check_resize(resize: int | None) -> int | None:
     return int(resize)
 
 
-def _check_max_pixels(max_pixels: int | None) -> int | None:
-    if max_pixels is None:
+def positive_int_or_none(value: int | None, name: str) -> int | None:
+    """`value` as an int when it is a positive integer, None for None; ImpError otherwise."""
+    if value is None:
         return None
-    if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, np.integer)) or max_pixels < 1:
-        raise ImpError(f"max_pixels must be a positive integer or None, not {max_pixels!r}")
-    return int(max_pixels)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ImpError(f"{name} must be a positive integer or None, not {value!r}")
+    return int(value)
+
 
 
 def _resized(gray: np.ndarray, target: int | None, path: str | None,
