@@ -442,3 +442,16 @@ def test_command_error_is_one_line(tmp_path):
     assert result.output.strip().count("\n") == 0 and "evaluation set not found" in result.output
     result = CliRunner().invoke(eval_command, [str(tmp_path), "--methods", "sift", "--quiet"])
     assert result.exit_code == 1 and "unknown method" in result.output
+
+
+def test_feature_weights_reach_the_baselines_extractor(pose_set, tmp_path) -> None:
+    """--feature-weights is the extractor's file for every method, baselines alone included."""
+    result = CliRunner().invoke(eval_command, [str(pose_set), "--methods", "mnn", "--features", "superpoint",
+                                               "--feature-weights", str(tmp_path / "nosuch.pth"), "--quiet"])
+    assert result.exit_code != 0 and "nosuch.pth" in result.output
+    # Without the option the report's settings are as before.
+    out = tmp_path / "r.json"
+    result = CliRunner().invoke(eval_command, [str(pose_set), "--methods", "mnn", "--max-keypoints", "256",
+                                               "--resize", "320", "--json", str(out), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "feature_weights" not in json.loads(out.read_text())["settings"]["matcher_options"]

@@ -22,7 +22,8 @@ from .common import matcher_options
     help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test); options after "
     "colons, e.g. imp:early_stop=false or nnrt:ratio=0.9.",
 )
-@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights"), defaults={"device": "cpu"})
+@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights", "feature_weights"),
+                 defaults={"device": "cpu"})
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write summaries and per-pair records here.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -42,6 +43,7 @@ def eval_command(
     resize: int,
     device: str,
     weights: str | None,
+    feature_weights: str | None,
     json_path: Path | None,
     quiet: bool,
     sfm: bool,
@@ -66,12 +68,14 @@ def eval_command(
 
         default_methods = ctx.get_parameter_source("methods") == click.core.ParameterSource.DEFAULT
         matcher = dict(features=features, max_keypoints=max_keypoints, resize=resize or None, device=device,
-                       weights=weights)
+                       weights=weights, feature_weights=feature_weights)
         run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, sfm_intrinsics, json_path,
                 console, quiet)
         return
     options = dict(methods=methods, features=features, max_keypoints=max_keypoints, resize=resize or None,
                    device=device, weights=weights)
+    if feature_weights:  # recorded in the report's matcher options only when given
+        options["feature_weights"] = feature_weights
     try:
         report = _run(evaluate, list(set_dirs), options, console, quiet)
         if json_path is not None:

@@ -136,7 +136,8 @@ def evaluate(
     specs = parse_methods(methods)
     check_matcher_options(matcher_options)
     runners = build_methods(specs, features, max_keypoints, resize, device, weights, model, matcher_options)
-    extract = feature_extractor(runners, features, max_keypoints, resize, device)
+    extract = feature_extractor(runners, features, max_keypoints, resize, device,
+                                matcher_options.get("feature_weights"))
     sets = [evaluate_set(d, runners, extract, progress) for d in dirs]
     settings = {
         "impcli": __version__,

@@ -208,7 +208,8 @@ def build_methods(
 
 
 def feature_extractor(
-    methods: Sequence[Method], features: str, max_keypoints: int, resize: int | None, device: str
+    methods: Sequence[Method], features: str, max_keypoints: int, resize: int | None, device: str,
+    feature_weights: PathLike | None = None,
 ) -> Callable[[Path], Features]:
     """The extraction every method shares: a Matcher's own when there is one.
 
@@ -218,5 +219,6 @@ def feature_extractor(
     for method in methods:
         if isinstance(method, LearnedMethod):
             return method.matcher.extract
-    extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(resolve_device(device)))
+    extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(resolve_device(device)),
+                              weights=feature_weights)
     return lambda path: extractor.extract(load_image(path, resize=resize))
