@@ -222,3 +222,16 @@ def test_a_corrupt_image_is_listed_not_fatal(run, tmp_path):
     assert list(result.failed_images) == ["broken.jpg"] and result.mapping.registered == 5
     assert result.mapping.unregistered == ["broken.jpg"]
     assert json.loads((tmp_path / "summary.json").read_text())["failed_images"].keys() == {"broken.jpg"}
+
+
+def test_imp_viz_draws_a_model_from_above(run, tmp_path):
+    out, _, _ = run
+    target = tmp_path / "top.png"
+    result = CliRunner().invoke(cli, ["viz", str(out / "model"), "--out", str(target)])
+    assert result.exit_code == 0, result.output
+    from PIL import Image
+
+    assert Image.open(target).size[0] > 100 and "Wrote" in result.output
+    # A folder that holds no model is one error line.
+    result = CliRunner().invoke(cli, ["viz", str(tmp_path), "--out", str(tmp_path / "x.png")])
+    assert result.exit_code == 1 and "holds no COLMAP model" in result.output

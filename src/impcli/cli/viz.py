@@ -24,6 +24,7 @@ Examples:
   imp viz res.json --epipolar 12                12 epipolar lines from F
   imp viz res.json --gt pairs_with_gt.txt       pose errors in the header
   imp viz res.json --images /data/scene         images looked up in that folder
+  imp viz out/model --out top.png               a reconstruction's cameras and points from above
 
 \b
 Inliers are green, outliers red. --gt takes a pairs_with_gt file (the line of
@@ -184,8 +185,21 @@ def _from_dict(cls: Any, data: dict[str, Any]) -> "MatchResult":
     return result
 
 
-@click.command(epilog=EXAMPLES, short_help="Plot a result: inliers, outliers, per-block trace.")
-@click.argument("result_path", metavar="RES.json")
+def _top_view(model: Path, target: Path, quiet: bool) -> None:
+    """A model's cameras and points from above (reconstruction.topview)."""
+    from ..errors import ImpError
+    from ..reconstruction.topview import write_top_view
+
+    if not (model / "images.bin").is_file() and not (model / "images.txt").is_file():
+        raise ImpError(f"{model} is a folder but holds no COLMAP model (images.bin or images.txt)")
+    check_output_path(str(target), "--out")
+    write_top_view(model, target)
+    if not quiet:
+        stdout_console().print(f"Wrote {target}")
+
+
+@click.command(epilog=EXAMPLES, short_help="Plot a result (inliers, per-block trace) or a model (top view).")
+@click.argument("result_path", metavar="RES.json|MODEL")
 @click.option("--out", "-o", type=click.Path(dir_okay=False), default=None,
               help="PNG to write (default: RES.png beside RES.json).")
 @click.option("--images", type=str, default=None, metavar="DIR", help="Folder to find the images in (overrides the stored paths).")
@@ -197,8 +211,15 @@ def _from_dict(cls: Any, data: dict[str, Any]) -> "MatchResult":
 @user_errors
 def viz(result_path: str, out: str | None, images: str | None, iterations: bool, epipolar: int,
         gt: str | None, quiet: bool) -> None:
-    """Plot a match result: the two images side by side, inliers green, outliers red."""
+    """Plot a match result: the two images side by side, inliers green, outliers red.
+
+    Given a COLMAP model folder instead (imp reconstruct's OUT/model), draw the cameras and
+    points from above.
+    """
     path = Path(result_path)
+    if path.is_dir():
+        _top_view(path, Path(out) if out else path.with_name(f"{path.name}_topview.png"), quiet)
+        return
     result = read_result(path)
     target = Path(out) if out else path.with_suffix(".png")
     check_output_path(str(target), "--out")
