@@ -16,11 +16,10 @@ from impcli.datasets.sfm import (
     covisible_pairs,
     draw_pairs,
     label_pair,
-    relative_pose,
-    rotation_angle_deg,
     sfm_records,
 )
 from impcli.features.base import Features
+from impcli.reconstruction.scoring import CameraPose
 
 
 def _rotation_y(deg: float) -> np.ndarray:
@@ -30,7 +29,7 @@ def _rotation_y(deg: float) -> np.ndarray:
 
 def _view(name: str, R: np.ndarray, t: np.ndarray, keypoints: np.ndarray, ids: np.ndarray) -> SfmView:
     # f = 100, principal point (50, 50) in COLMAP's convention, 100 x 100 pixels.
-    return SfmView(name, "SIMPLE_PINHOLE", np.array([100.0, 50.0, 50.0]), (100, 100), R, t,
+    return SfmView(name, "SIMPLE_PINHOLE", np.array([100.0, 50.0, 50.0]), (100, 100), CameraPose(R, t),
                    np.asarray(keypoints, np.float64), np.asarray(ids, np.int64))
 
 
@@ -77,13 +76,11 @@ def test_a_visible_point_is_unmatched_only_far_from_every_keypoint(model: SfmMod
     assert label_pair(model, "a.jpg", "b.jpg", unmatched_px=2.5).unmatched0[4]
 
 
-def test_relative_pose_and_rotation() -> None:
-    a = _view("a", np.eye(3), np.zeros(3), np.zeros((0, 2)), np.zeros(0))
-    b = _view("b", _rotation_y(30.0), np.array([0.0, 0.0, 1.0]), np.zeros((0, 2)), np.zeros(0))
-    R, t = relative_pose(a, b)
-    np.testing.assert_allclose(R, _rotation_y(30.0))
-    np.testing.assert_allclose(t, [0.0, 0.0, 1.0])
-    assert rotation_angle_deg(R) == pytest.approx(30.0)
+def test_pairs_carry_their_relative_rotation() -> None:
+    a = _view("a", np.eye(3), np.zeros(3), [[50, 50]], [1])
+    b = _view("b", _rotation_y(30.0), np.array([0.0, 0.0, 1.0]), [[50, 50]], [1])
+    (pair,) = covisible_pairs(SfmModel({"a": a, "b": b}, {1: np.array([0.0, 0.0, 10.0])}), min_shared=1)
+    assert pair.rotation_deg == pytest.approx(30.0)
 
 
 def test_pairs_are_drawn_across_rotation_bins() -> None:
@@ -124,7 +121,8 @@ def test_records_carry_our_keypoints_and_refuse_others(model: SfmModel) -> None:
 
 def test_unsupported_camera_models_are_refused() -> None:
     with pytest.raises(ImpError, match="OPENCV_FISHEYE"):
-        SfmView("x", "OPENCV_FISHEYE", np.zeros(8), (10, 10), np.eye(3), np.zeros(3), np.zeros((0, 2)), np.zeros(0))
+        SfmView("x", "OPENCV_FISHEYE", np.zeros(8), (10, 10), CameraPose(np.eye(3), np.zeros(3)), np.zeros((0, 2)),
+                np.zeros(0))
 
 
 def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:

@@ -21,7 +21,6 @@ read in COLMAP's convention and every array that leaves this module is in ours.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -29,8 +28,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import ImpError
-
-COLMAP_OFFSET = 0.5
+from ..geometry.pose import angle_error_rotation
+from ..io.colmap import COLMAP_OFFSET
+from ..reconstruction.scoring import CameraPose, relative_pose
 #: Camera models whose projection `SfmView.project` implements (pycolmap's names).
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 #: Relative-rotation bins (degrees) that pair sampling draws from evenly.
@@ -41,7 +41,7 @@ ROTATION_BINS = (0.0, 10.0, 20.0, 40.0, 180.0)
 class SfmView:
     """One registered image of a model, in COLMAP's pixel convention.
 
-    R, t: world-to-camera (X_cam = R X_world + t). point_ids: (N,) the 3D point of each
+    pose: world-to-camera (X_cam = R X_world + t). point_ids: (N,) the 3D point of each
     keypoint, -1 where none. keypoints: (N, 2) the model's 2D points.
     """
 
@@ -49,8 +49,7 @@ class SfmView:
     model: str
     params: np.ndarray
     size: tuple[int, int]
-    R: np.ndarray
-    t: np.ndarray
+    pose: CameraPose
     keypoints: np.ndarray
     point_ids: np.ndarray
 
@@ -72,7 +71,7 @@ class SfmView:
 
     def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (M, 3) -> pixels (M, 2) in COLMAP's convention, and a mask of those in front."""
-        cam = X @ self.R.T + self.t
+        cam = X @ np.asarray(self.pose.R).T + np.asarray(self.pose.t).reshape(3)
         depth = cam[:, 2]
         front = depth > 1e-9
         xy = cam[:, :2] / np.where(front, depth, 1.0)[:, None]
@@ -99,16 +98,6 @@ class SfmModel:
 
     def xyz(self, ids: np.ndarray) -> np.ndarray:
         return np.array([self.points[int(i)] for i in ids], np.float64).reshape(-1, 3)
-
-
-def relative_pose(a: SfmView, b: SfmView) -> tuple[np.ndarray, np.ndarray]:
-    """T_0to1 from view a to view b: X_b = R X_a + t."""
-    R = b.R @ a.R.T
-    return R, b.t - R @ a.t
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 @dataclass
@@ -186,8 +175,8 @@ def covisible_pairs(model: SfmModel, min_shared: int = 30) -> list[PairCandidate
         for b in names[i + 1:]:
             shared = len(point_sets[a] & point_sets[b])
             if shared >= min_shared:
-                R, _ = relative_pose(model.views[a], model.views[b])
-                out.append(PairCandidate(a, b, shared, rotation_angle_deg(R)))
+                R, _ = relative_pose(model.views[a].pose, model.views[b].pose)
+                out.append(PairCandidate(a, b, shared, angle_error_rotation(R, np.eye(3))))
     return out
 
 
@@ -215,21 +204,20 @@ def draw_pairs(candidates: Sequence[PairCandidate], max_pairs: int, seed: int = 
 
 def model_from_pycolmap(reconstruction: Any) -> SfmModel:
     """An SfmModel from a pycolmap.Reconstruction (registered images only)."""
-    views: dict[str, SfmView] = {}
-    def value(attribute: Any) -> Any:  # pycolmap has made some properties methods
-        return attribute() if callable(attribute) else attribute
+    from ..reconstruction.mapping import model_poses
 
+    views: dict[str, SfmView] = {}
+    poses = model_poses(reconstruction)
     for image in reconstruction.images.values():
-        if not value(image.has_pose):
+        if image.name not in poses:
             continue
         camera = reconstruction.cameras[image.camera_id]
-        matrix = np.asarray(value(image.cam_from_world).matrix(), np.float64)
         points2D = image.points2D
         keypoints = np.array([p.xy for p in points2D], np.float64).reshape(-1, 2)
         ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in points2D], np.int64)
         views[image.name] = SfmView(
             name=image.name, model=camera.model.name, params=np.asarray(camera.params, np.float64),
-            size=(int(camera.width), int(camera.height)), R=matrix[:, :3], t=matrix[:, 3],
+            size=(int(camera.width), int(camera.height)), pose=poses[image.name],
             keypoints=keypoints, point_ids=ids)
     points = {int(i): np.asarray(p.xyz, np.float64) for i, p in reconstruction.points3D.items()}
     return SfmModel(views, points)
@@ -251,7 +239,7 @@ def sfm_records(model: SfmModel, pairs: Sequence[PairCandidate], features: Calla
             _check_same_keypoints(f.keypoints, model.views[name])
         labels = label_pair(model, pair.name0, pair.name1, match_px, unmatched_px)
         v0, v1 = model.views[pair.name0], model.views[pair.name1]
-        R, t = relative_pose(v0, v1)
+        R, t = relative_pose(v0.pose, v1.pose)
         records.append({"seed": index, "kind": kind[:16], "f0": f0, "f1": f1, "K0": v0.K, "K1": v1.K,
                         "R": R, "t": t, "matches": labels.matches, "unmatched0": labels.unmatched0,
                         "unmatched1": labels.unmatched1})
