@@ -8,10 +8,8 @@ calls it, and draws its progress and summary with rich.
 
 from __future__ import annotations
 
-import contextlib
-import signal
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -23,10 +21,11 @@ from .common import (
     fail,
     matcher_options,
     pop_matcher_options,
-    stderr_console,
+    sigterm_as_interrupt,
     stdout_console,
     user_errors,
 )
+from .progress import RichStages, stage_bars
 
 if TYPE_CHECKING:
     from ..batch import BatchCounts
@@ -52,55 +51,6 @@ Rerunning the same command skips finished images and pairs. Pairs that fail
 OUTDIR/failures.txt with the reason, in pairs-file format, and the exit status
 is 2. One run at a time per OUTDIR: a second one exits at once, naming the first.
 """
-
-
-# --- progress --------------------------------------------------------------------------------
-
-
-class _RichStages:
-    """The library's progress reports drawn as rich bars, one per stage."""
-
-    def __init__(self, bars: Any):
-        self.bars = bars
-        self.task: Any = None
-
-    def start(self, stage: str, total: int) -> None:
-        self.task = self.bars.add_task(stage, total=total, note="")
-
-    def update(self, note: str) -> None:
-        self.bars.update(self.task, note=note)
-
-    def advance(self) -> None:
-        self.bars.advance(self.task)
-
-
-def _progress(quiet: bool) -> Any:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    console = stderr_console(quiet)
-    return Progress(
-        TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[note]}"),
-        console=console, disable=quiet or not console.is_terminal,
-    )
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """Let `kill` stop the run like Ctrl-C does: between writes, with a message."""
-
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 # --- the command -----------------------------------------------------------------------------
@@ -145,8 +95,8 @@ def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, 
     with output_lock(out):  # before loading the model: a second run on OUTDIR stops at once
         matcher = build_matcher(options)
         try:
-            with _sigterm_as_interrupt(), _progress(quiet) as bars:
-                run_batch(entries, images, out, matcher, json_dir=json_dir, progress=_RichStages(bars), counts=counts)
+            with sigterm_as_interrupt(), stage_bars(quiet) as bars:
+                run_batch(entries, images, out, matcher, json_dir=json_dir, progress=RichStages(bars), counts=counts)
         except KeyboardInterrupt:
             done = counts.skipped + counts.matched
             fail(f"interrupted after {done} of {len(entries)} pairs; rerun the same command to resume",

@@ -10,6 +10,7 @@ import contextlib
 import functools
 import os
 import re
+import signal
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -17,7 +18,6 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, Sequence, T
 
 import click
 
-from ..features import EXTRACTORS as FEATURES
 from ..pipeline.options import MatcherOptions
 
 if TYPE_CHECKING:
@@ -77,6 +77,24 @@ def user_errors(func: F) -> F:
             fail("interrupted", EXIT_INTERRUPTED)
 
     return wrapper  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Let `kill` stop the run like Ctrl-C does: between writes, with a message."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 # --- consoles ----------------------------------------------------------------------------------

@@ -189,7 +189,7 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     from ..io.results import write_json_atomic
     from ..reconstruction import MapperOptions
     from ..reconstruction.pairs import list_images
-    from .batch import _progress, _RichStages
+    from .progress import RichStages, stage_bars
     from .common import build_matcher, pop_matcher_options, stdout_console
 
     names = [folder.resolve().name for folder in photos]
@@ -203,11 +203,11 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     for folder, name in zip(photos, names):
         try:
             spec = pairs if pairs != "auto" else _auto_pairs(len(list_images(folder)))
-            with _progress(quiet) as bars:
+            with stage_bars(quiet) as bars:
                 report = build_sfm_cache(folder, out_dir / name, work_root / name, matcher, pairs=spec,
                                          max_pairs=max_pairs, min_shared=min_shared, seed=seed, match_px=match_px,
                                          unmatched_px=unmatched_px, mapper=mapper,
-                                         progress=_RichStages(bars))
+                                         progress=RichStages(bars))
         except (ImpError, OSError) as exc:  # a folder with no model or no pairs must not stop the others
             failures[name] = str(exc).splitlines()[0]
             stderr_console(quiet).print(f"{name}: {failures[name]}")

@@ -62,7 +62,8 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
     from ..batch import output_lock
     from ..reconstruction import CameraOptions, MapperOptions, reconstruct
     from ..reconstruction.cameras import read_intrinsics_file
-    from .batch import _progress, _RichStages, _sigterm_as_interrupt
+    from .common import sigterm_as_interrupt
+    from .progress import RichStages, stage_bars
     from .common import build_matcher
 
     cameras = CameraOptions(
@@ -75,9 +76,9 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
     with output_lock(out_dir):
         matcher = build_matcher(pop_matcher_options(kwargs))
         try:
-            with _sigterm_as_interrupt(), _progress(quiet) as bars:
+            with sigterm_as_interrupt(), stage_bars(quiet) as bars:
                 run = reconstruct(images, out_dir, matcher, pairs=pairs, cameras=cameras, mapper=mapping,
-                                  progress=_RichStages(bars))
+                                  progress=RichStages(bars))
         except KeyboardInterrupt:
             fail("interrupted; rerun the same command to resume from the features and matches done",
                  EXIT_INTERRUPTED)
