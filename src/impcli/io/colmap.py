@@ -75,7 +75,8 @@ def import_pycolmap() -> Any:
     return pycolmap
 
 
-def _camera(pycolmap: Any, image: ColmapImage) -> "pycolmap.Camera":
+def colmap_camera(pycolmap: Any, image: ColmapImage) -> "pycolmap.Camera":
+    """The COLMAP camera of an image: PINHOLE from a known K, else COLMAP's default guess."""
     width, height = image.size
     if image.K is not None:
         K = image.K
@@ -146,7 +147,7 @@ def write_colmap_database(
 
 
 def _write_image(pycolmap: Any, db: Any, image: ColmapImage) -> int:
-    camera = _camera(pycolmap, image)
+    camera = colmap_camera(pycolmap, image)
     camera.camera_id = db.write_camera(camera)
     rig = pycolmap.Rig()
     rig.add_ref_sensor(camera.sensor_id)

@@ -24,7 +24,7 @@ from PIL import Image
 
 from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
-from ..io.colmap import ColmapImage, _camera
+from ..io.colmap import ColmapImage, colmap_camera
 from .mapping import import_pycolmap
 
 #: Camera modes: `auto` shares one camera when every image has the same size and focal prior.
@@ -163,7 +163,7 @@ def assign_cameras(database: str | os.PathLike[str], priors: Mapping[str, Camera
         rig_of: dict[int, int] = {}  # camera id -> rig id
         for image in images:
             prior = priors[image.name]
-            camera = _camera(pycolmap, ColmapImage(image.name, prior.size, np.zeros((0, 2)), prior.K))
+            camera = colmap_camera(pycolmap, ColmapImage(image.name, prior.size, np.zeros((0, 2)), prior.K))
             camera.has_prior_focal_length = prior.K is not None
             camera.camera_id = images[0].camera_id if shared else image.camera_id
             if camera.camera_id not in rig_of:
