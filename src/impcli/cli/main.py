@@ -16,6 +16,7 @@ from .bench import bench
 from .compare import compare_command
 from .data import data
 from .eval import eval_command
+from .finetune import finetune_command
 from .info import info
 from .match import match
 from .reconstruct import reconstruct_command
@@ -40,6 +41,7 @@ Examples:
   imp data synthetic CACHE --textures PHOTOS     build a training cache of synthetic pairs
   imp train --data CACHE --out RUN --generate N  train the matcher on synthetic scenes
   imp validate RUN/model.pt --val CACHE          held-out accuracy of trained weights
+  imp finetune PHOTOS --out MINE.pt              adapt the matcher to your own photos
   imp average A.pt B.pt --out SOUP.pt            weight average of fine-tunes of one model
   imp bench --threads 2                          matcher speed and memory, IMP vs EIMP
   imp info                                       versions, devices, weight files
@@ -63,6 +65,7 @@ cli.add_command(eval_command)
 cli.add_command(compare_command)
 cli.add_command(data)
 cli.add_command(train_command)
+cli.add_command(finetune_command)
 cli.add_command(validate_command)
 cli.add_command(average_command)
 cli.add_command(bench)

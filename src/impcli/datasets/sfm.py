@@ -21,7 +21,7 @@ read in COLMAP's convention and every array that leaves this module is in ours.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -288,6 +288,9 @@ class SfmSceneReport:
     reconstruct_s: float
     label_s: float
     cache: str
+    # The two images of each labelled pair, in the cache's order (pair i has seed i): what a
+    # split into training and held-out images needs, since the cache stores no names.
+    pair_names: list[tuple[str, str]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -334,4 +337,5 @@ def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, mat
         candidate_pairs=len(candidates), pairs=len(records),
         matches_per_pair=float(np.mean([len(r["matches"]) for r in records])),
         unmatched_per_pair=float(np.mean([r["unmatched0"].sum() + r["unmatched1"].sum() for r in records])),
-        reconstruct_s=reconstruct_s, label_s=time.perf_counter() - start, cache=str(cache))
+        reconstruct_s=reconstruct_s, label_s=time.perf_counter() - start, cache=str(cache),
+        pair_names=[(c.name0, c.name1) for c in picked])
