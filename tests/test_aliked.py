@@ -373,3 +373,39 @@ def test_imp_batch_caches_aliked_features(random_aliked: Path, herzjesu, tmp_pat
     again = CliRunner().invoke(cli, args)
     assert again.exit_code == 0, again.output
     assert "images: 2 (2 cached, 0 extracted" in again.stdout and "1 matched, 1 already done" in again.stdout
+
+
+def test_synthetic_cache_of_aliked_features_validates_aliked_weights_only(random_aliked, tmp_path,
+                                                                           texture_dir) -> None:
+    """`imp data synthetic --features aliked` stores ALIKED features; `imp validate` scores
+    ALIKED matcher weights on it and refuses weights for other features in one line."""
+    import json
+
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+    from impcli.datasets.cache import load_cache
+    from impcli.models.imp import IMP, IMPConfig, save_model
+
+    cache = tmp_path / "cache"
+    runner = CliRunner()
+    result = runner.invoke(cli, ["data", "synthetic", str(cache), "--num", "2", "--features", "aliked",
+                                 "--feature-weights", str(random_aliked), "--textures", str(texture_dir),
+                                 "--width", "192", "--height", "144", "--max-keypoints", "200", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((cache / "cache.json").read_text())["extractor"] == "aliked"
+    pair = load_cache(cache)[0]
+    assert pair["descriptors0"].shape[1] == 64  # aliked-t16: 64-d descriptors, unlike RootSIFT's 128
+
+    torch.manual_seed(0)
+    weights = tmp_path / "imp_aliked.pt"
+    save_model(IMP(IMPConfig(features="aliked", descriptor_dim=64, num_blocks=2)), weights)
+    ok = runner.invoke(cli, ["validate", str(weights), "--val", str(cache), "--pairs", "2", "--quiet"])
+    assert ok.exit_code == 0, ok.output
+    assert "AUC@10" in ok.output
+
+    rootsift = tmp_path / "imp_rootsift.pt"
+    save_model(IMP(IMPConfig(features="rootsift", num_blocks=2)), rootsift)
+    bad = runner.invoke(cli, ["validate", str(rootsift), "--val", str(cache), "--quiet"])
+    assert bad.exit_code == 1
+    assert "holds aliked features, not rootsift" in bad.output and "Traceback" not in bad.output

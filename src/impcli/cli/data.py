@@ -63,7 +63,12 @@ def data() -> None:
 @click.option("--num", type=click.IntRange(min=1), default=4000, show_default=True, help="Number of pairs (seeds).")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Processes.")
 @click.option("--max-keypoints", type=click.IntRange(1, 32767), default=1024, show_default=True,
-              help="RootSIFT keypoints per view.")
+              help="Keypoints per view.")
+@click.option("--features", type=click.Choice(EXTRACTORS), default="rootsift", show_default=True,
+              help="Local features stored in the cache.")
+@click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Your superpoint_v1.pth for --features superpoint, or an ALIKED file (default: found as "
+                   "`imp info` says).")
 @texture_options
 @click.option("--shard-size", type=click.IntRange(min=1), default=200, show_default=True, help="Pairs per shard file.")
 @click.option("--width", type=click.IntRange(min=16), default=640, show_default=True)
@@ -78,7 +83,8 @@ def data() -> None:
               help="Probability that a surface carries a repeated pattern (facade windows, tiles).")
 @click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
-def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, textures: str | None,
+def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, features: str,
+              feature_weights: str | None, textures: str | None,
               procedural: bool, shard_size: int, width: int, height: int, baseline: tuple[float, float],
               max_rotation: float, gaze_offset: float, repeated: float, quiet: bool) -> None:
     """Render NUM synthetic pairs (seeds START on) into the cache folder OUT.
@@ -99,7 +105,8 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
         try:
             paths = build_cache(out, start, num, workers=workers, max_keypoints=max_keypoints, texture_dir=folder,
                                 shard_size=shard_size, progress=_log_lines(quiet), size=(width, height), cameras=cameras,
-                                repeated=repeated, on_progress=update)
+                                repeated=repeated, on_progress=update, extractor=features,
+                                extractor_weights=feature_weights)
         except ValueError as exc:  # a folder built with other settings
             raise ImpError(str(exc)) from None
     click.echo(f"{len(paths)} shards in {out}", err=True)

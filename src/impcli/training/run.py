@@ -16,17 +16,28 @@ def _open_caches(paths: str | list[str], features: str):
     from ..datasets.cache import ConcatPairs
 
     if isinstance(paths, (str, Path)):
-        return _open_cache(str(paths), features)
-    parts = [_open_cache(p, features) for p in paths]
+        return open_cache(str(paths), features)
+    parts = [open_cache(p, features) for p in paths]
     return parts[0] if len(parts) == 1 else ConcatPairs(parts)
 
 
-def _open_cache(path: str, features: str):
+def cache_settings(path: str | Path) -> dict:
+    """The settings a cache folder was built with (its cache.json), {} when it records none."""
+    meta = Path(path) / "cache.json"
+    try:
+        settings = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return {}
+    return settings if isinstance(settings, dict) else {}
+
+
+def open_cache(path: str, features: str):
+    """The cache at `path`, as ImpError unless it exists and holds `features`."""
     from ..datasets.cache import load_cache
 
-    meta = Path(path) / "cache.json"
-    if meta.exists():
-        built_with = json.loads(meta.read_text()).get("extractor", "rootsift")
+    settings = cache_settings(path)
+    if settings:
+        built_with = settings.get("extractor", "rootsift")
         if built_with != features:
             raise ImpError(f"{path} holds {built_with} features, not {features}; build another cache")
     try:
@@ -74,7 +85,7 @@ def run_training(
         _build_cache(cfg.val_dir, 1_000_000, generate_val, workers=workers, texture_dir=texture_dir,
                     extractor=cfg.model.features, extractor_weights=feature_weights)
     features = cfg.model.features
-    val = _open_cache(cfg.val_dir, features) if cfg.val_dir else None
+    val = open_cache(cfg.val_dir, features) if cfg.val_dir else None
     _open_caches(cfg.train_dir, features)  # fail early and clearly when there is no data
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -43,13 +43,13 @@ def pair_names(seed: int) -> tuple[str, str]:
 def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | None = None, blocks: bool = True,
              progress: ProgressCallback | None = None, **options: Any) -> EvalReport:
     """Score `weights` on the first `num_pairs` pairs of the cache `val_dir`; options go to Matcher."""
-    from ..datasets.cache import load_cache
     from ..evaluation.methods import LearnedMethod, MethodSpec
     from ..evaluation.pairs import POSE, PosePair
     from ..evaluation.scoring import POSE_THRESHOLDS_DEG, SetReport, score_pose_pair, summarize, unscored_record
     from ..features.base import Features
     from ..models.imp import load_model
     from ..pipeline.matcher import Matcher
+    from .run import cache_settings, open_cache
     from .sampling import collate, sample_keypoints
     from .trainer import block_precision_recall
 
@@ -60,15 +60,20 @@ def validate(weights: str, val_dir: str, num_pairs: int = 200, threads: int | No
         torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     model = load_model(weights)
+    # The cache holds features of the type the weights were trained for (checked below),
+    # made by the extractor file it records; the matcher is built for the same features.
+    options.setdefault("features", model.config.features)
+    built = cache_settings(val_dir)
+    recorded = built.get("extractor_weights")
+    if recorded and options["features"] == built.get("extractor") and Path(recorded).is_file():
+        options.setdefault("feature_weights", recorded)
     matcher = Matcher(model=model, resize=None, **options)
     mode = matcher.options.mode
     method = LearnedMethod(MethodSpec(mode, mode, {k: v for k, v in options.items() if k != "mode"}), matcher)
     # Block metrics at the threshold the matcher applies, so that an option changes both.
     theta_m = matcher.options.theta_m(model.config.match_threshold)
-    try:
-        pairs = load_cache(val_dir)
-    except FileNotFoundError as exc:
-        raise ImpError(str(exc)) from None
+    # The cache must hold the features the weights were trained for (a clear error otherwise).
+    pairs = open_cache(val_dir, model.config.features)
     rng = np.random.default_rng(0)
     correct = predicted = total = 0
     records = []
