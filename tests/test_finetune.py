@@ -159,13 +159,17 @@ def test_the_command_reuses_the_reconstruction_resumes_and_refuses_overwrites(ti
     args = ["finetune", str(photos), "--out", str(root / "cli" / "w.pt"), "--work", str(root / "work"),
             "--init", str(random_weights), "--holdout", "0.4", "--modes", "eimp", "--max-keypoints", "256",
             "--resize", "0", "--threads", "1", "--steps", "1", "--batch-size", "2", "--keypoints", "128",
-            "--min-shared", "20", "--min-train-pairs", "1", "--min-heldout-pairs", "1", "--quiet"]
+            "--min-shared", "20", "--min-train-pairs", "1", "--min-heldout-pairs", "1",
+            # Any cache of the same features mixes in: the first run's training pairs stand in for synthetic ones.
+            "--data", str(root / "out" / "mine.finetune" / "split" / "train"), "--quiet"]
     runner = CliRunner()
     result = runner.invoke(cli, args)
     assert result.exit_code == 0, result.output
     assert "held-out pairs: " in result.output and "fine-tuned" in result.output
     assert "written to" in result.output.splitlines()[-1]
     assert (root / "cli" / "w.pt").is_file() and (root / "cli" / "w.json").is_file()
+    training = json.loads((root / "cli" / "w.json").read_text())["training"]
+    assert training["data_fraction"] == 0.5 and len(training["data"]) == 1
 
     again = runner.invoke(cli, args)
     assert again.exit_code == 1 and "exists; give --force" in again.output
