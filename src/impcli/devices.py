@@ -1,10 +1,17 @@
-"""Choosing the torch device: one rule for matching, training and benchmarks."""
+"""Choosing the torch device, the CPU threads and the precision: one rule for matching, training
+and benchmarks."""
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import torch
 
 from .errors import ImpError
+
+#: Environment variables through which a user has already chosen the thread count.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -17,3 +24,93 @@ def resolve_device(name: str) -> torch.device:
         return torch.device(name)
     except RuntimeError:
         raise ImpError(f"unknown device {name!r}; use cpu, cuda or auto") from None
+
+
+# --- threads ------------------------------------------------------------------------------------
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask: a container's or taskset's limit)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def busy_cpus() -> int:
+    """CPUs other processes keep busy: the 1-minute load average, rounded (0 where unknown).
+
+    Read before this process starts its own work, it is the others' load.
+    """
+    try:
+        return int(os.getloadavg()[0] + 0.5)
+    except (AttributeError, OSError):
+        return 0
+
+
+def default_threads(cpus: int | None = None, busy: int | None = None, torch_default: int | None = None) -> int | None:
+    """The thread count a matcher uses when none is given, or None to leave torch's alone.
+
+    min(usable CPUs, torch's own default (the physical cores)) less the CPUs other processes
+    keep busy, at least 1. torch's OpenMP threads wait for each other at every operation: one
+    of them descheduled by another process stalls the rest, and on this project's 2-core machine
+    with another job running, 2 threads ran the matcher 1.5-2.5x slower than 1 (README, Speed).
+    None when OMP_NUM_THREADS or MKL_NUM_THREADS is set: the user has chosen.
+    """
+    if any(os.environ.get(name) for name in THREAD_VARIABLES):
+        return None
+    cpus = usable_cpus() if cpus is None else cpus
+    busy = busy_cpus() if busy is None else busy
+    torch_default = torch.get_num_threads() if torch_default is None else torch_default
+    return max(1, min(cpus, torch_default) - busy)
+
+
+def set_threads(threads: int | None) -> int:
+    """Give torch and OpenCV `threads` (None: `default_threads`); the count torch now uses."""
+    chosen = threads or default_threads()
+    if chosen:
+        import cv2
+
+        torch.set_num_threads(int(chosen))
+        cv2.setNumThreads(int(chosen))
+    return torch.get_num_threads()
+
+
+# --- precision ----------------------------------------------------------------------------------
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Does this CPU compute bfloat16 natively (AMX tiles, or AVX-512 BF16)?
+
+    Without either, bf16 matrix products are emulated and slower than float32.
+    """
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if all(callable(probe) for probe in probes):
+        return any(probe() for probe in probes)
+    return bool(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
+
+
+def resolve_precision(name: str | None, device: torch.device) -> torch.dtype:
+    """The dtype the network blocks run in: fp32, bf16, or auto (None): bf16 only on a CPU that
+    computes it natively. CUDA stays fp32 under auto: the bf16 path is untested on a GPU."""
+    if name in (None, "auto"):
+        return torch.bfloat16 if device.type == "cpu" and cpu_has_fast_bf16() else torch.float32
+    if name == "fp32":
+        return torch.float32
+    if name == "bf16":
+        return torch.bfloat16
+    raise ImpError(f"unknown precision {name!r}; use fp32, bf16 or auto")
+
+
+def precision_name(dtype: torch.dtype) -> str:
+    return {torch.float32: "fp32", torch.bfloat16: "bf16"}[dtype]

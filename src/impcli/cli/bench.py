@@ -15,7 +15,9 @@ from .common import stdout_console, user_errors
               help="imp-all (every block), imp (early stop), eimp (early stop + adaptive pooling), "
                    "eimp-matchability (eimp, pooling candidates by matchability).")
 @click.option("--runs", type=int, default=3, show_default=True, help="Timed runs after one warm-up (median).")
-@click.option("--threads", type=int, default=None, help="Threads for torch and OpenCV (default: all cores).")
+@click.option("--threads", type=int, default=None,
+              help="Threads for torch and OpenCV (default: all cores; on a machine busy with other jobs 1 is "
+                   "often faster, README Speed).")
 @click.option("--weights", type=click.Path(exists=True, dir_okay=False), default=None, help="Matcher weights.")
 @click.option("--upscale", type=float, default=1.5, show_default=True,
               help="Enlarge the images first, so they give enough keypoints for the largest counts.")
@@ -26,10 +28,16 @@ from .common import stdout_console, user_errors
               help="Long side the images are resized to for the extraction timings (as imp match --resize).")
 @click.option("--extract-keypoints", type=int, default=2048, show_default=True,
               help="Keypoint budget for the extraction timings (as imp match --max-keypoints).")
+@click.option("--kernels", default="fast", show_default=True,
+              help="Comma-separated: fast (scaling-form Sinkhorn, fused attention), reference (the float32 path "
+                   "they replaced). Both: every mode is timed with each, runs interleaved, and the table gives the "
+                   "speed-up.")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None,
+              help="What the network blocks run in (default auto: bf16 only on a CPU with AMX or AVX-512 BF16).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the numbers here.")
 @user_errors
 def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors, extract_resize, extract_keypoints,
-          json_out):
+          kernels, precision, json_out):
     """Time the matcher alone on one image pair, then each feature type's extraction.
 
     \b
@@ -37,6 +45,7 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
       imp bench --threads 2 --json bench.json        the bundled example pair
       imp bench a.jpg b.jpg --keypoints 1024,2048 --runs 5
       imp bench --keypoints 2048 --modes imp --extractors rootsift,aliked
+      imp bench --keypoints 2048 --modes imp,eimp --kernels fast,reference --threads 1
     """
     from rich.console import Console
     from rich.table import Table
@@ -57,19 +66,26 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
     chosen = extractors.strip().lower()
     extractor_names = None if chosen == "all" else [] if chosen == "none" else \
         [name.strip() for name in chosen.split(",") if name.strip()]
+    paths = [k.strip().lower() for k in kernels.split(",") if k.strip()]
     console = Console(stderr=True)
     report = run_benchmark(image0, image1, counts, [m.strip() for m in modes.split(",") if m.strip()], runs=runs,
                            threads=threads, weights=weights, upscale=upscale, progress=console.print,
                            extractors=extractor_names, extract_resize=extract_resize or None,
-                           extract_keypoints=extract_keypoints)
+                           extract_keypoints=extract_keypoints, kernels=paths, precision=precision)
 
-    table = Table(title=f"matcher time per pair, {report.threads} threads, {report.machine}")
-    for col in ("keypoints", "mode", "median time", "x imp-all", "blocks run", "kept in last block", "matches",
-                "peak RSS"):
+    both = len(set(paths)) > 1
+    table = Table(title=f"matcher time per pair, {report.threads} threads, {report.precision}, {report.machine}, "
+                        f"load {report.load_before:.1f} at start")
+    columns = ["keypoints", "mode", *(["kernels"] if both else []), "median time", "CPU time", "x imp-all",
+               *(["speed-up"] if both else []), "blocks run", "kept in last block", "matches", "peak RSS"]
+    for col in columns:
         table.add_column(col, justify="right")
     for row in report.rows:
-        ratio = report.ratio(row.mode, row.keypoints)
-        table.add_row(str(row.keypoints), row.mode, f"{row.median_s:.3f} s", f"{ratio:.2f}" if ratio else "-",
+        ratio = report.ratio(row.mode, row.keypoints, kernels=row.kernels)
+        speedup = report.speedup(row.mode, row.keypoints) if row.kernels == "fast" else None
+        table.add_row(str(row.keypoints), row.mode, *([row.kernels] if both else []), f"{row.median_s:.3f} s",
+                      f"{row.cpu_s:.3f} s", f"{ratio:.2f}" if ratio else "-",
+                      *([f"{speedup:.2f}x" if speedup else "-"] if both else []),
                       f"{row.blocks:.1f}", f"{row.kept_last_block[0]} / {row.kept_last_block[1]}", str(row.matches),
                       f"{row.peak_rss_gb:.2f} GB")
     out = stdout_console()

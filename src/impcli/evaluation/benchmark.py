@@ -3,7 +3,12 @@ the time each feature type takes to extract.
 
 Everything runs in one process, on the same features: the pair's keypoints are extracted
 once (timed separately) at the largest count and the top-N by score are used for each N.
-Peak memory is the process's resident set size sampled while a configuration runs.
+Each configuration (mode, and kernels: the fast path or the reference it replaced) is warmed up,
+then the timed runs go round all configurations of a keypoint count in turn (A, B, A, B, ...),
+so that a machine whose speed drifts (other jobs starting and stopping) slows every
+configuration alike and the ratios between them stay fair. Peak memory is the process's
+resident set size sampled during a configuration's runs (it includes what earlier
+configurations left allocated).
 Extraction is timed per feature type on the pair at the matching commands' working size.
 """
 
@@ -60,6 +65,10 @@ class PeakMemory:
         self.peak = max(self.peak, _rss_bytes())
 
 
+#: Kernel paths a benchmark can time: the fast one, and the reference it is checked against.
+KERNELS = ("fast", "reference")
+
+
 @dataclass
 class BenchRow:
     mode: str
@@ -70,6 +79,8 @@ class BenchRow:
     peak_rss_gb: float
     kept_last_block: tuple[int, int]  # keypoints in each image in the last block run
     matches: int
+    kernels: str = "fast"
+    cpu_s: float = 0.0  # median process CPU time per run (all threads together)
 
 
 @dataclass
@@ -94,14 +105,24 @@ class BenchReport:
     extraction: list[ExtractionRow] = field(default_factory=list)
     #: feature type -> why its extraction was not timed (its weights were not found)
     extraction_skipped: dict[str, str] = field(default_factory=dict)
+    precision: str = "fp32"  # what the network blocks ran in
+    load_before: float = 0.0  # 1-minute load average when the benchmark started
 
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def ratio(self, mode: str, keypoints: int, reference: str = "imp-all") -> float | None:
-        a = next((r for r in self.rows if r.mode == mode and r.keypoints == keypoints), None)
-        b = next((r for r in self.rows if r.mode == reference and r.keypoints == keypoints), None)
+    def row(self, mode: str, keypoints: int, kernels: str = "fast") -> BenchRow | None:
+        return next((r for r in self.rows if (r.mode, r.keypoints, r.kernels) == (mode, keypoints, kernels)), None)
+
+    def ratio(self, mode: str, keypoints: int, reference: str = "imp-all", kernels: str = "fast") -> float | None:
+        """Time of `mode` over the time of `reference`, both with `kernels`."""
+        a, b = self.row(mode, keypoints, kernels), self.row(reference, keypoints, kernels)
         return a.median_s / b.median_s if a and b and b.median_s > 0 else None
+
+    def speedup(self, mode: str, keypoints: int) -> float | None:
+        """Reference kernels' time over the fast kernels' time, same mode and count."""
+        fast, reference = self.row(mode, keypoints, "fast"), self.row(mode, keypoints, "reference")
+        return reference.median_s / fast.median_s if fast and reference and fast.median_s > 0 else None
 
 
 def top_n(features: Features, n: int) -> Features:
@@ -180,9 +201,15 @@ def run_benchmark(
     extractors: list[str] | None = None,
     extract_resize: int | None = 1024,
     extract_keypoints: int = 2048,
+    kernels: list[str] | None = None,
+    precision: str | None = None,
 ) -> BenchReport:
-    """Time Matcher.match_features per mode and keypoint count (median of `runs` after a warm-up),
-    then each feature type's extraction (`load_extractors`, `time_extraction`; [] times none)."""
+    """Time Matcher.match_features per mode, kernels and keypoint count (median of `runs` after a
+    warm-up, the runs interleaved across configurations), then each feature type's extraction
+    (`load_extractors`, `time_extraction`; [] times none).
+
+    kernels: any of KERNELS (default: the fast path only); precision: MatcherOptions.precision.
+    """
     import cv2
     import torch
 
@@ -193,16 +220,21 @@ def run_benchmark(
         torch.set_num_threads(threads)
         cv2.setNumThreads(threads)
     threads = torch.get_num_threads()
+    from ..errors import ImpError
+
     unknown = [m for m in modes if m not in MODES]
     if unknown:
-        from ..errors import ImpError
-
         raise ImpError(f"unknown benchmark modes {unknown}; known: {', '.join(MODES)}")
+    kernels = list(kernels or ["fast"])
+    if not kernels or any(k not in KERNELS for k in kernels):
+        raise ImpError(f"unknown kernels {kernels}; known: {', '.join(KERNELS)}")
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
 
     # Built first, so that a type named but not available fails before the long matcher runs.
     extracting, skipped = load_extractors(extractors, extract_keypoints) if extractors != [] else ({}, {})
-    matchers = {m: Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads, **MODES[m])
-                for m in modes}
+    matchers = {(m, k): Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads,
+                                kernels=k, precision=precision, **MODES[m])
+                for m in modes for k in kernels}
     first = next(iter(matchers.values()))
 
     def load(image):
@@ -215,29 +247,43 @@ def run_benchmark(
 
     start = time.perf_counter()
     f0, f1 = first.extractor.extract(load(image0)), first.extractor.extract(load(image1))
+    from ..devices import precision_name
+
     report = BenchReport(threads=threads, extract_s=(time.perf_counter() - start) / 2,
-                         image_size=f0.image_size, machine=machine_description())
+                         image_size=f0.image_size, machine=machine_description(),
+                         precision=precision_name(first.precision), load_before=load_before)
     for n in keypoints:
         a, b = top_n(f0, n), top_n(f1, n)
         if min(len(a), len(b)) < n:
             if progress:
                 progress(f"skipping {n} keypoints: the images give only {min(len(f0), len(f1))}")
             continue
-        for mode in modes:
-            matcher = matchers[mode]
+        for matcher in matchers.values():
             matcher.match_features(a, b)  # warm-up
-            times, blocks, result = [], [], None
-            with PeakMemory() as memory:
-                for _ in range(runs):
-                    result = matcher.match_features(a, b)
-                    times.append(result.timing["match_s"])
-                    blocks.append(len([it for it in result.iterations if "block" in it]))
+        times: dict = {key: [] for key in matchers}
+        cpu: dict = {key: [] for key in matchers}
+        blocks: dict = {key: [] for key in matchers}
+        peaks: dict = {key: 0 for key in matchers}
+        results: dict = {}
+        for _ in range(runs):
+            for key, matcher in matchers.items():  # A, B, A, B: drift slows all alike
+                with PeakMemory() as memory:
+                    started = time.process_time()
+                    results[key] = result = matcher.match_features(a, b)
+                    cpu[key].append(time.process_time() - started)
+                peaks[key] = max(peaks[key], memory.peak)
+                times[key].append(result.timing["match_s"])
+                blocks[key].append(len([it for it in result.iterations if "block" in it]))
+        for (mode, kernel), matcher in matchers.items():
+            key = (mode, kernel)
+            result = results[key]
             last = [it for it in result.iterations if "block" in it][-1]
-            row = BenchRow(mode, n, statistics.median(times), times, float(np.mean(blocks)),
-                           memory.peak / 2**30, (last["keypoints0"], last["keypoints1"]), result.num_matches)
+            row = BenchRow(mode, n, statistics.median(times[key]), times[key], float(np.mean(blocks[key])),
+                           peaks[key] / 2**30, (last["keypoints0"], last["keypoints1"]), result.num_matches,
+                           kernels=kernel, cpu_s=statistics.median(cpu[key]))
             report.rows.append(row)
             if progress:
-                progress(f"{mode:8s} {n:5d} kpts: {row.median_s:.3f} s, {row.blocks:.1f} blocks, "
+                progress(f"{mode:8s} {kernel:9s} {n:5d} kpts: {row.median_s:.3f} s, {row.blocks:.1f} blocks, "
                          f"{row.peak_rss_gb:.2f} GB")
     report.extraction = time_extraction(image0, image1, extracting, resize=extract_resize, runs=runs)
     report.extraction_skipped = skipped

@@ -14,10 +14,12 @@ from typing import Any, Callable
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from ..errors import ImpError
 from ..safe_torch import load_tensors
-from .sinkhorn import log_optimal_transport
+from .sinkhorn import log_optimal_transport, sinkhorn
+from .workspace import Workspace
 
 
 @dataclass
@@ -34,10 +36,17 @@ class IMPConfig:
     # Multiplies the (unit-norm) input descriptors so that the untrained network already
     # matches like a sharp descriptor matcher: <25 d0, 25 d1> / sqrt(128) spans ~55 logits.
     descriptor_scale: float = 25.0
+    # How the network computes, not what it is (so not written to weights files): True runs
+    # Sinkhorn in its scaling form at inference and fused attention wherever the probabilities
+    # are not read; False is the reference float32 path they are tested against (log-domain
+    # Sinkhorn, every attention matrix materialised). The same weights give the same matches
+    # to float32 rounding either way (tests/test_speed_paths.py).
+    fast: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["encoder_layers"] = list(self.encoder_layers)
+        del d["fast"]
         return d
 
     @staticmethod
@@ -81,6 +90,8 @@ class IMPConfig:
         for width in self.encoder_layers:
             whole("encoder_layers width", width, 1, MAX_WIDTH)
         whole("sinkhorn_iterations", self.sinkhorn_iterations, 0, 1000)
+        if not isinstance(self.fast, bool):
+            raise ImpError(f"IMP config fast must be true or false, got {self.fast!r}")
         for name, value, low, high in (("match_threshold", self.match_threshold, 0.0, 1.0),
                                        ("descriptor_scale", self.descriptor_scale, 0.0, 1e6)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
@@ -123,6 +134,22 @@ class KeypointEncoder(nn.Module):
         return self.encoder(torch.cat([kpts_normalized, scores.unsqueeze(-1)], -1))
 
 
+def _softmax_in_place(logits: torch.Tensor) -> torch.Tensor:
+    """softmax over the last dimension, written over `logits`: one N x M buffer, one fused pass.
+
+    ATen's softmax kernel reads each row before it writes it, so its out= form may alias its
+    input (tests/test_speed_paths.py checks it against torch.softmax). Where that operator is
+    missing, the same in place with four passes.
+    """
+    softmax_out = getattr(getattr(torch.ops.aten, "_softmax", None), "out", None)
+    if softmax_out is not None:
+        return softmax_out(logits, -1, False, out=logits)
+    logits -= logits.amax(-1, keepdim=True)
+    logits.exp_()
+    logits /= logits.sum(-1, keepdim=True)
+    return logits
+
+
 class Attention(nn.Module):
     """Multi-head attention probabilities softmax(q k^T / sqrt(d)), returned, not hidden."""
 
@@ -136,17 +163,31 @@ class Attention(nn.Module):
         b, n, d = x.shape
         return x.view(b, n, self.heads, d // self.heads).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
-        """(B, N, D), (B, M, D) -> probabilities (B, H, N, M)."""
-        q, k = self.split(self.q(x)), self.split(self.k(source))
-        logits = (q / math.sqrt(q.shape[-1])) @ k.transpose(-1, -2)
+    def project(self, x: torch.Tensor, source: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Queries of x and keys of source, split into heads: (B, H, N, D/H), (B, H, M, D/H)."""
+        return self.split(self.q(x)), self.split(self.k(source))
+
+    def probabilities(self, q: torch.Tensor, k: torch.Tensor, fast: bool = True,
+                      out: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, H, N, D/H), (B, H, M, D/H) -> probabilities (B, H, N, M), written into `out` if
+        given (fast inference only)."""
         if torch.is_grad_enabled():
-            return logits.softmax(-1)
+            return ((q / math.sqrt(q.shape[-1])) @ k.transpose(-1, -2)).softmax(-1)
         # Inference: softmax in place, one N x M buffer instead of three (1 GB each at 8k points).
+        if fast:
+            scaled = q / math.sqrt(q.shape[-1])
+            if out is None:
+                return _softmax_in_place(scaled @ k.transpose(-1, -2))
+            return _softmax_in_place(torch.matmul(scaled, k.transpose(-1, -2), out=out))
+        logits = (q / math.sqrt(q.shape[-1])) @ k.transpose(-1, -2)
         logits -= logits.amax(-1, keepdim=True)
         logits.exp_()
         logits /= logits.sum(-1, keepdim=True)
         return logits
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor, fast: bool = True) -> torch.Tensor:
+        """(B, N, D), (B, M, D) -> probabilities (B, H, N, M)."""
+        return self.probabilities(*self.project(x, source), fast=fast)
 
 
 class MessagePass(nn.Module):
@@ -162,11 +203,24 @@ class MessagePass(nn.Module):
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
 
-    def forward(self, x: torch.Tensor, source: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
+    def values(self, source: torch.Tensor) -> torch.Tensor:
+        """V(source) split into heads: (B, H, M, D/H)."""
         b, m, d = source.shape
-        v = self.value(source).view(b, m, self.heads, d // self.heads).transpose(1, 2)
-        message = (prob @ v).transpose(1, 2).reshape(b, -1, d)
+        return self.value(source).view(b, m, self.heads, d // self.heads).transpose(1, 2)
+
+    def update(self, x: torch.Tensor, message: torch.Tensor) -> torch.Tensor:
+        """x plus the residual of the per-head messages (B, H, N, D/H)."""
+        b, n, d = x.shape
+        message = message.transpose(1, 2).reshape(b, n, d)
         return x + self.mlp(torch.cat([x, self.merge(message)], -1))
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
+        return self.update(x, prob @ self.values(source))
+
+    def fused(self, x: torch.Tensor, source: torch.Tensor, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """`forward` with the probabilities of (q, k) never materialised (fused attention, which
+        on the CPU works in tiles that stay in cache); the same update to float32 rounding."""
+        return self.update(x, F.scaled_dot_product_attention(q, k, self.values(source)))
 
 
 class SharedAttention(nn.Module):
@@ -182,11 +236,31 @@ class SharedAttention(nn.Module):
         self.passes = nn.ModuleList(MessagePass(dim, heads) for _ in range(passes))
 
     def forward(
-        self, x0: torch.Tensor, x1: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns updated x0, x1 and the attention probabilities A0 (queries x0), A1 (queries x1)."""
+        self, x0: torch.Tensor, x1: torch.Tensor, probabilities: bool = True, fast: bool = True,
+        workspace: Workspace | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Returns updated x0, x1 and the attention probabilities A0 (queries x0), A1 (queries x1).
+
+        probabilities=False (with fast): nothing will read A0, A1, so they are never formed; each
+        pass runs fused attention on the same queries and keys (the attention is the same
+        matrix in both passes, only the values change), and A0, A1 come back as None.
+        workspace (fast inference): A0, A1 are written into its slots "attention0" and "attention1",
+        so they are valid only until the next layer that uses the same workspace.
+        """
         src0, src1 = (x1, x0) if self.cross else (x0, x1)
-        a0, a1 = self.attention(x0, src0), self.attention(x1, src1)
+        (q0, k0), (q1, k1) = self.attention.project(x0, src0), self.attention.project(x1, src1)
+        if fast and not probabilities:
+            for message_pass in self.passes:
+                x0, x1 = message_pass.fused(x0, src0, q0, k0), message_pass.fused(x1, src1, q1, k1)
+                src0, src1 = (x1, x0) if self.cross else (x0, x1)
+            return x0, x1, None, None
+        out0 = out1 = None
+        if workspace is not None and fast and not torch.is_grad_enabled():
+            b, h = q0.shape[:2]
+            out0 = workspace.take("attention0", (b, h, q0.shape[2], k0.shape[2]), q0.dtype, q0.device)
+            out1 = workspace.take("attention1", (b, h, q1.shape[2], k1.shape[2]), q1.dtype, q1.device)
+        a0 = self.attention.probabilities(q0, k0, fast, out0)
+        a1 = self.attention.probabilities(q1, k1, fast, out1)
         for message_pass in self.passes:
             x0, x1 = message_pass(x0, src0, a0), message_pass(x1, src1, a1)
             src0, src1 = (x1, x0) if self.cross else (x0, x1)
@@ -211,6 +285,11 @@ def _keep_all(prob: torch.Tensor) -> torch.Tensor:
     return prob
 
 
+#: What a block does with its attention probabilities: a function of each matrix, or None
+#: when nothing reads them (then they are not even formed, with the fast path).
+Reduce = Callable[[torch.Tensor], Any] | None
+
+
 class Block(nn.Module):
     """Self-attention, then cross-attention, with the same weights for both images."""
 
@@ -220,14 +299,24 @@ class Block(nn.Module):
         self.cross_attention = SharedAttention(dim, heads, cross=True)
 
     def forward(
-        self, x0: torch.Tensor, x1: torch.Tensor, reduce: Callable[[torch.Tensor], Any] = _keep_all
+        self, x0: torch.Tensor, x1: torch.Tensor, reduce: Reduce = _keep_all, fast: bool = True,
+        workspace: Workspace | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, BlockAttention]:
         """`reduce` is applied to each attention matrix as soon as its layer is done, so that the
-        full (N x N) matrices of the self layer are freed before the cross layer makes its own."""
-        x0, x1, s0, s1 = self.self_attention(x0, x1)
-        s0, s1 = reduce(s0), reduce(s1)
-        x0, x1, c0, c1 = self.cross_attention(x0, x1)
-        return x0, x1, BlockAttention(s0, s1, reduce(c0), reduce(c1))
+        full (N x N) matrices of the self layer are freed before the cross layer makes its own.
+        reduce=None: the probabilities are not wanted (every field of the BlockAttention is None).
+        workspace: memory the matrices are written into (both layers use the same), for a `reduce`
+        that keeps nothing of the matrix it is given (`pooling.received_attention`)."""
+        wanted = reduce is not None
+        apply = reduce if reduce is not None else _discard
+        x0, x1, s0, s1 = self.self_attention(x0, x1, wanted, fast, workspace)
+        s0, s1 = apply(s0), apply(s1)
+        x0, x1, c0, c1 = self.cross_attention(x0, x1, wanted, fast, workspace)
+        return x0, x1, BlockAttention(s0, s1, apply(c0), apply(c1))
+
+
+def _discard(_: torch.Tensor | None) -> None:
+    return None
 
 
 class MatchAssignment(nn.Module):
@@ -245,8 +334,26 @@ class MatchAssignment(nn.Module):
         f0, f1 = self.proj(x0), self.proj(x1)
         return f0 @ f1.transpose(1, 2) / math.sqrt(f0.shape[-1])
 
-    def forward(self, x0: torch.Tensor, x1: torch.Tensor, iterations: int) -> torch.Tensor:
-        return log_optimal_transport(self.scores(x0, x1), self.dustbin, iterations)
+    def couplings(self, x0: torch.Tensor, x1: torch.Tensor, workspace: Workspace | None = None) -> torch.Tensor:
+        """`scores` with the dustbin row and column, (B, m+1, n+1), made in place: the product is
+        written straight into the bordered matrix instead of being copied there (inference),
+        in the workspace's slot "assignment" if one is given."""
+        f0, f1 = self.proj(x0), self.proj(x1)
+        (b, m, d), n = f0.shape, f1.shape[1]
+        shape = (b, m + 1, n + 1)
+        out = f0.new_empty(shape) if workspace is None else workspace.take("assignment", shape, f0.dtype, f0.device)
+        torch.matmul(f0 / math.sqrt(d), f1.transpose(1, 2), out=out[:, :m, :n])
+        out[:, m, :] = self.dustbin
+        out[:, :m, n] = self.dustbin
+        return out
+
+    def forward(self, x0: torch.Tensor, x1: torch.Tensor, iterations: int, fast: bool = True,
+                workspace: Workspace | None = None) -> torch.Tensor:
+        """Log assignment (B, m+1, n+1). With a workspace (fast inference), it lives in the slot
+        "assignment": valid until the next call with the same workspace."""
+        if fast and not torch.is_grad_enabled():
+            return sinkhorn(self.couplings(x0, x1, workspace), iterations, fast, workspace=workspace, overwrite=True)
+        return log_optimal_transport(self.scores(x0, x1), self.dustbin, iterations, fast)
 
 
 class IMP(nn.Module):
@@ -270,21 +377,26 @@ class IMP(nn.Module):
         return d + self.encoder(normalize_keypoints(kpts, size), scores)
 
     def block(
-        self, index: int, x0: torch.Tensor, x1: torch.Tensor, reduce: Callable[[torch.Tensor], Any] = _keep_all
+        self, index: int, x0: torch.Tensor, x1: torch.Tensor, reduce: Reduce = _keep_all, fast: bool | None = None,
+        workspace: Workspace | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, BlockAttention]:
-        return self.blocks[index](x0, x1, reduce)
+        """Block `index` on both feature sets; `reduce` and `workspace` as in `Block.forward`; fast:
+        the config's path unless given (a caller comparing both paths passes it)."""
+        return self.blocks[index](x0, x1, reduce, self.config.fast if fast is None else fast, workspace)
 
-    def assign(self, index: int, x0: torch.Tensor, x1: torch.Tensor, iterations: int | None = None) -> torch.Tensor:
-        """Log assignment (B, m+1, n+1) of block `index`."""
-        return self.assignments[index](x0, x1, iterations or self.config.sinkhorn_iterations)
+    def assign(self, index: int, x0: torch.Tensor, x1: torch.Tensor, iterations: int | None = None,
+               fast: bool | None = None, workspace: Workspace | None = None) -> torch.Tensor:
+        """Log assignment (B, m+1, n+1) of block `index` (`MatchAssignment.forward`)."""
+        return self.assignments[index](x0, x1, iterations or self.config.sinkhorn_iterations,
+                                       self.config.fast if fast is None else fast, workspace)
 
     def forward(self, data: dict[str, torch.Tensor], num_blocks: int | None = None) -> list[torch.Tensor]:
-        """All blocks, for training: the log assignment after every block."""
+        """All blocks, for training: the log assignment after every block (attention not kept)."""
         x0 = self.encode(data["keypoints0"], data["scores0"], data["descriptors0"], data["size0"])
         x1 = self.encode(data["keypoints1"], data["scores1"], data["descriptors1"], data["size1"])
         outputs = []
         for t in range(num_blocks or self.config.num_blocks):
-            x0, x1, _ = self.block(t, x0, x1)
+            x0, x1, _ = self.block(t, x0, x1, None)
             outputs.append(self.assign(t, x0, x1))
         return outputs
 

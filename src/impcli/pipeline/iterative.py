@@ -6,17 +6,21 @@ Then pose-guided matching with the final F, and one last robust estimate.
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
 
+from ..devices import resolve_precision
 from ..features.base import Features
 from ..geometry.epipolar import sampson_distance_matrix_torch
 from ..geometry.pose import pose_change
 from ..models.imp import IMP
 from ..models.pooling import adaptive_pooling, prunable, received_attention
 from ..models.sinkhorn import mutual_matches, sinkhorn
+from ..models.workspace import Workspace
 from .geometry import PoseEstimate, estimate_pose, ransac_threshold_px
 from .options import MatcherOptions
 
@@ -40,10 +44,6 @@ def _to_tensors(f: Features, device: torch.device):
     return kpts, scores, desc, size
 
 
-def _discard(_: torch.Tensor) -> None:
-    return None
-
-
 def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """(1, m) -> current-index pairs (M, 2) and their scores."""
     idx0 = torch.nonzero(matches0[0] >= 0).squeeze(1)
@@ -59,11 +59,14 @@ def pose_guided_matches(
     threshold_px: float,
     match_threshold: float,
     renormalize: int = 0,
+    fast: bool = True,
+    workspace: Workspace | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero the assignment where the Sampson distance under F exceeds threshold_px, match again.
 
     kpts (m, 2), (n, 2) in pixels. Only pairs within the epipolar band can come out.
-    renormalize: Sinkhorn iterations on the gated matrix (0: the paper's plain mask).
+    renormalize: Sinkhorn iterations on the gated matrix (0: the paper's plain mask); fast and
+    workspace: which Sinkhorn, and its memory (`models.sinkhorn.sinkhorn`).
     """
     F_t = torch.as_tensor(F, dtype=torch.float64, device=kpts0.device)
     dist_sq = sampson_distance_matrix_torch(F_t, kpts0.double(), kpts1.double())
@@ -73,7 +76,7 @@ def pose_guided_matches(
     if renormalize:
         # Transport again inside the band: mass that sat on pairs the pose rules out moves to
         # the pairs it allows (or the dustbin), instead of vanishing.
-        gated = sinkhorn(gated, renormalize)
+        gated = sinkhorn(gated, renormalize, fast, workspace=workspace, overwrite=True)
     return mutual_matches(gated, match_threshold)
 
 
@@ -95,6 +98,11 @@ def _guides_better(estimate: PoseEstimate, guide: PoseEstimate | None, guide_wit
     if guide_with == "last" or guide is None:
         return True
     return estimate.geometry.num_inliers >= guide.geometry.num_inliers  # ties go to the later block
+
+
+def _blocks_in(precision: torch.dtype, device: torch.device):
+    """The context the network blocks run in: autocast to `precision`, or nothing for float32."""
+    return nullcontext() if precision == torch.float32 else torch.autocast(device.type, dtype=precision)
 
 
 def _pool(x: torch.Tensor, keep: torch.Tensor, selected: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -129,10 +137,18 @@ def run_loop(
     opts: MatcherOptions,
     K0: np.ndarray | None = None,
     K1: np.ndarray | None = None,
+    precision: torch.dtype | None = None,
 ) -> LoopOutcome:
-    """Blocks until the pose converges (or the last block), then pose-guided matching."""
+    """Blocks until the pose converges (or the last block), then pose-guided matching.
+
+    precision: what the blocks run in (default: opts.precision resolved for the device). Under
+    bf16 only the blocks autocast; the assignment scores, Sinkhorn, pooling's scores and the
+    poses stay float32.
+    """
     device = next(model.parameters()).device
     cfg = model.config
+    fast = opts.kernels != "reference"
+    precision = precision or resolve_precision(opts.precision, device)
     theta_m = opts.theta_m(cfg.match_threshold)
     num_blocks = min(opts.num_blocks or cfg.num_blocks, cfg.num_blocks)
     images = _Images(feats0, feats1, K0, K1)
@@ -147,6 +163,8 @@ def run_loop(
     keep0 = torch.arange(len(feats0), device=device)
     keep1 = torch.arange(len(feats1), device=device)
 
+    workspace = Workspace()  # this call's large matrices, their memory reused by every block
+    scores_of = partial(received_attention, fast=fast)  # what pooling reads of each attention matrix
     trace: list[dict] = []
     pose: PoseEstimate | None = None
     guide: PoseEstimate | None = None  # the estimate pose-guided matching gates with
@@ -162,16 +180,21 @@ def run_loop(
         # Sets only shrink: once pooling can remove nothing from either set, EIMP does what IMP
         # does rather than score, match and estimate for nothing.
         prunes = pooling and (prunable(len(keep0), floor) or prunable(len(keep1), floor))
-        # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP); the full
-        # attention matrices are 4 x N^2 floats each, 1 GB apiece at 8k keypoints.
-        x0, x1, attention = model.block(t, x0, x1, received_attention if prunes else _discard)
+        # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP, and then the fast
+        # path never forms them); the full attention matrices are 4 x N^2 floats each, 1 GB apiece
+        # at 8k keypoints.
+        with _blocks_in(precision, device):
+            x0, x1, attention = model.block(t, x0, x1, scores_of if prunes else None, fast, workspace)
+        x0, x1 = x0.float(), x1.float()
         is_last = t == num_blocks - 1
         pose_block = t + 1 >= opts.first_pose_block
         if not (prunes or is_last or pose_block):
             # Nothing reads this block's matches: IMP skips its Sinkhorn (half a block's time).
             entry["time_s"] = time.perf_counter() - start
             continue
-        log_p = model.assign(t, x0, x1)
+        # log_p lives in the workspace: the next block's assignment overwrites it, and nothing
+        # reads a block's assignment after the next one is made.
+        log_p = model.assign(t, x0, x1, fast=fast, workspace=workspace)
         pairs, scores = _pairs(*mutual_matches(log_p, theta_m))
         entry["matches"] = int(len(pairs))
 
@@ -212,7 +235,7 @@ def run_loop(
         cur1 = torch.from_numpy(feats1.keypoints).to(device)[keep1]
         gate = opts.guided_threshold * max(*feats0.image_size, *feats1.image_size)
         pairs, scores = _pairs(*pose_guided_matches(log_p, cur0, cur1, guide.geometry.F, gate, theta_m,
-                                                    opts.guided_renormalize))
+                                                    opts.guided_renormalize, fast, workspace))
         trace.append({"stage": "pose_guided", "gated_by_block": guide_block, "matches": int(len(pairs)),
                       "time_s": time.perf_counter() - start})
 

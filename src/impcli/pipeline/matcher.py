@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..errors import ImpError
-from ..devices import resolve_device
+from ..devices import precision_name, resolve_device, resolve_precision, set_threads
 from ..features import get_extractor
 from ..features.base import Features
 from ..geometry.pose import implausible_camera
@@ -68,12 +68,14 @@ class Matcher:
             raise ImpError(f"Matcher takes a MatcherOptions or keyword arguments, not {type(options).__name__}")
         self.options = options.replace(**changes) if changes else options
         o = self.options
-        if o.threads:
-            torch.set_num_threads(int(o.threads))
+        # Given threads, or the default for this machine and its load (impcli.devices.default_threads).
+        set_threads(o.threads)
         # Trained assignments are sharp: their tails underflow into denormal floats, which
         # x86 CPUs compute 10-100x slower. Flushing them to zero changes no match.
         torch.set_flush_denormal(True)
         self.device = resolve_device(o.device)
+        #: What the network blocks run in (o.precision resolved for this machine).
+        self.precision = resolve_precision(o.precision, self.device)
         if model is None:
             self.weights_path: Path | None = find_matcher_weights(o.features, o.weights)
             model = load_model(self.weights_path, self.device)
@@ -125,7 +127,7 @@ class Matcher:
         if len(feats0) < 2 or len(feats1) < 2:
             flags.append("few_keypoints")
         else:
-            outcome = run_loop(self.model, feats0, feats1, self.options, K0, K1)
+            outcome = run_loop(self.model, feats0, feats1, self.options, K0, K1, precision=self.precision)
             matches, scores, iterations = outcome.matches, outcome.scores, outcome.iterations
             flags += outcome.flags
 
@@ -164,6 +166,7 @@ class Matcher:
             flags=sorted(set(flags), key=flags.index),
             reasons=reasons,
             timing={"match_s": time.perf_counter() - start},
-            config={**self.options.to_dict(), "model": self.model.config.to_dict(),
+            config={**self.options.to_dict(), "precision_used": precision_name(self.precision),
+                    "model": self.model.config.to_dict(),
                     "weights": str(self.weights_path) if self.weights_path else None},
         )

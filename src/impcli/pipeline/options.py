@@ -20,6 +20,8 @@ MODES = ("imp", "eimp")
 GUIDES = ("most_inliers", "last")
 CANDIDATES = ("best_match", "matchability")
 DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "fp32", "bf16")
+KERNELS = ("fast", "reference")
 
 
 def option(
@@ -75,7 +77,20 @@ class MatcherOptions:
                                          "decompression bombs; large JPEGs are decoded at the working size).",
                              minimum=1)
     device: str = option("cpu", "auto uses CUDA when available.", cli_choices=DEVICES, cli_default="auto")
-    threads: int | None = option(None, "CPU threads for torch and OpenCV (default: their own choice).", minimum=1)
+    threads: int | None = option(
+        None, "CPU threads for torch and OpenCV (default: the cores this process may use, less those other "
+              "processes keep busy, at least 1; impcli.devices.default_threads).", minimum=1)
+    # None (auto) resolves per machine (impcli.devices.resolve_precision); a result's config
+    # records what ran as precision_used. The default is None, not "auto", so that stores made
+    # before the option existed still resume.
+    precision: str | None = option(
+        None, "Network blocks in fp32, or bf16 (autocast; scores, Sinkhorn and poses stay fp32). Default auto: "
+              "bf16 only on a CPU with AMX or AVX-512 BF16, else fp32 (never bf16 on CUDA: untested on a GPU).",
+        choices=PRECISIONS)
+    kernels: str | None = option(
+        None, "fast (default): scaling-form Sinkhorn, fused attention where no probability is read, reused "
+              "memory for the large matrices; reference: the float32 path they replaced and are checked against "
+              "(log-domain Sinkhorn, every matrix new), for comparisons.", choices=KERNELS)
     weights: str | None = option(
         None, "Matcher weights file or folder (default: $IMPCLI_MATCHER_WEIGHTS, the bundled weights, "
               "~/.cache/impcli).", metavar="PATH", recorded=False)

@@ -1,0 +1,294 @@
+"""The fast paths (issue 24) against the reference they replace: same numbers, same matches.
+
+Speed itself is measured (README, Speed), never asserted; what is asserted here is that each
+fast path computes what its reference computes, that it steps aside where it cannot, and that
+the choices of threads and precision follow their rules.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from impcli import ImpError, Matcher
+from impcli import devices
+from impcli.evaluation.benchmark import top_n
+from impcli.models import sinkhorn as sk
+from impcli.models.imp import IMP, IMPConfig, _softmax_in_place, load_model, save_model
+from impcli.models.pooling import received_attention
+from impcli.models.sinkhorn import (column_argmax, log_optimal_transport, log_sinkhorn, mutual_matches,
+                                    scaling_sinkhorn, sinkhorn)
+from impcli.models.workspace import Workspace
+from impcli.pipeline.options import MatcherOptions
+
+from test_model import random_inputs
+
+
+def couplings_of(scores: torch.Tensor, dustbin: float) -> torch.Tensor:
+    b, m, n = scores.shape
+    z = torch.tensor(dustbin, dtype=scores.dtype)
+    return torch.cat([torch.cat([scores, z.expand(b, m, 1)], -1), torch.cat([z.expand(b, 1, n), z.expand(b, 1, 1)], -1)], 1)
+
+
+def realistic_scores(m: int, n: int, matches: int, seed: int = 0) -> torch.Tensor:
+    """Scores shaped like the trained network's at 2k keypoints: most pairs in [-18, 5], a few
+    true matches near 15-20 (the range measured on the example pair, block by block)."""
+    g = torch.Generator().manual_seed(seed)
+    scores = torch.randn(1, m, n, generator=g) * 4 - 6
+    rows, cols = torch.randperm(m, generator=g)[:matches], torch.randperm(n, generator=g)[:matches]
+    scores[0, rows, cols] = 15 + 5 * torch.rand(matches, generator=g)
+    return scores
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("m, n, dustbin", [(700, 500, 1.1), (300, 300, -2.0), (64, 900, 4.0)])
+def test_scaling_sinkhorn_matches_the_log_domain(m: int, n: int, dustbin: float) -> None:
+    c = couplings_of(realistic_scores(m, n, matches=min(m, n) // 3), dustbin)
+    truth = log_sinkhorn(c.double(), 10)
+    fast, reference = scaling_sinkhorn(c, 10), log_sinkhorn(c, 10)
+    assert fast is not None and fast.dtype == torch.float32
+    significant = truth > -20  # probabilities above 2e-9; below, both are float32 noise
+    # Against the float64 truth, dustbins included: the fast form (float64 sums) within 5e-6,
+    # closer than the float32 log-domain reference itself (about 1e-5).
+    assert float((fast.double() - truth)[significant].abs().max()) < 5e-6
+    assert float((reference.double() - truth)[significant].abs().max()) < 2e-5
+    assert float((fast - reference)[significant].abs().max()) < 2e-5
+    # The same matches come out.
+    assert torch.equal(mutual_matches(fast, 0.2)[0], mutual_matches(reference, 0.2)[0])
+
+
+@torch.no_grad()
+def test_scaling_sinkhorn_handles_batches_and_masked_entries() -> None:
+    scores = torch.cat([realistic_scores(200, 150, 40, seed=s) for s in range(3)])
+    c = couplings_of(scores, 1.0)
+    c[:, :200, :150][torch.rand(3, 200, 150) < 0.3] = float("-inf")  # as pose-guided matching gates
+    fast, reference = scaling_sinkhorn(c, 10), log_sinkhorn(c, 10)
+    assert fast is not None
+    assert torch.equal(torch.isinf(fast), torch.isinf(reference))
+    finite = torch.isfinite(reference) & (reference > -20)
+    assert float((fast - reference)[finite].abs().max()) < 2e-5
+
+
+def test_sinkhorn_falls_back_where_float32_cannot_hold_the_scaling(monkeypatch) -> None:
+    c = couplings_of(realistic_scores(100, 80, 20), 1.0)
+    reference = log_sinkhorn(c, 10)
+    with torch.no_grad():
+        monkeypatch.setattr(sk, "SCALING_FLOOR", 2.0)  # no sum can stay above: always too small
+        assert scaling_sinkhorn(c, 10) is None
+        assert torch.equal(sinkhorn(c, 10), reference)
+        monkeypatch.undo()
+        nan = c.clone()
+        nan[0, 3, 4] = float("nan")
+        assert scaling_sinkhorn(nan, 10) is None
+        # Scores spanning hundreds to thousands of logits: the rows and columns normalised by their
+        # maxima keep the fast form running, and closer to the float64 truth than the float32
+        # log domain, whose rounding grows with the scores' magnitude.
+        for scale in (200.0, 2000.0):
+            wide = couplings_of(torch.randn(1, 60, 50, generator=torch.Generator().manual_seed(3)) * scale, 0.0)
+            truth = log_sinkhorn(wide.double(), 10)
+            significant = truth > -20
+            fast = scaling_sinkhorn(wide, 10)
+            assert fast is not None
+            error_fast = (fast.double() - truth)[significant].abs().max()
+            error_log = (log_sinkhorn(wide, 10).double() - truth)[significant].abs().max()
+            assert error_fast < error_log
+
+
+def test_training_keeps_the_differentiable_log_domain() -> None:
+    scores = realistic_scores(40, 30, 10).requires_grad_()
+    dustbin = torch.tensor(1.0, requires_grad=True)
+    log_optimal_transport(scores, dustbin, 10).sum().backward()
+    grad_fast = scores.grad.clone()
+    scores.grad = None
+    dustbin.grad = None
+    log_optimal_transport(scores, dustbin, 10, fast=False).sum().backward()
+    assert torch.equal(grad_fast, scores.grad)
+
+
+def test_column_argmax_is_max_over_rows_with_ties() -> None:
+    g = torch.Generator().manual_seed(0)
+    for x in (torch.randn(2, 37, 23, generator=g), torch.randint(0, 3, (3, 40, 30), generator=g).float()):
+        assert torch.equal(column_argmax(x), x.max(1).indices)
+    # A view of a bordered matrix, as mutual_matches reads it.
+    full = torch.randn(1, 51, 41, generator=g)
+    assert torch.equal(column_argmax(full[:, :-1, :-1]), full[:, :-1, :-1].max(1).indices)
+
+
+def test_mutual_matches_stay_one_to_one_with_duplicate_rows() -> None:
+    scores = realistic_scores(50, 40, 20)
+    scores[0, 7] = scores[0, 3]  # a duplicated keypoint: its row ties with row 3 everywhere
+    log_p = log_optimal_transport(scores, torch.tensor(1.0), 10)
+    matches0, _ = mutual_matches(log_p, 0.0)
+    taken = matches0[0][matches0[0] >= 0]
+    assert len(taken) == len(set(taken.tolist()))
+    assert not (matches0[0, 3] >= 0 and matches0[0, 7] >= 0)
+
+
+def test_in_place_softmax_is_softmax() -> None:
+    x = torch.randn(2, 4, 33, 65) * 10
+    assert torch.allclose(_softmax_in_place(x.clone()), x.softmax(-1), atol=1e-7)
+
+
+@torch.no_grad()
+def test_fused_and_buffered_attention_give_the_reference_block() -> None:
+    model = IMP(IMPConfig(num_blocks=1)).eval()
+    torch.manual_seed(0)
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
+    data = random_inputs(90, 70)
+    x0 = model.encode(data["keypoints0"], data["scores0"], data["descriptors0"], data["size0"])
+    x1 = model.encode(data["keypoints1"], data["scores1"], data["descriptors1"], data["size1"])
+    ref0, ref1, ref_att = model.block(0, x0, x1, fast=False)
+    fused0, fused1, fused_att = model.block(0, x0, x1, None)  # probabilities never formed
+    assert fused_att.self0 is None and fused_att.cross1 is None
+    assert torch.allclose(fused0, ref0, atol=1e-5) and torch.allclose(fused1, ref1, atol=1e-5)
+    workspace = Workspace()
+    scores = model.block(0, x0, x1, lambda p: received_attention(p, fast=True), workspace=workspace)
+    assert torch.allclose(scores[0], ref0, atol=1e-5)
+    for got, want in zip((scores[2].self0, scores[2].self1, scores[2].cross0, scores[2].cross1),
+                         (ref_att.self0, ref_att.self1, ref_att.cross0, ref_att.cross1)):
+        assert torch.allclose(got, received_attention(want), rtol=1e-5, atol=1e-9)
+    # A smaller request reuses the same memory, in any dtype: views, never a reallocation.
+    first = workspace.take("attention0", (1, 4, 90, 90), torch.float32, x0.device).data_ptr()
+    assert workspace.take("attention0", (1, 4, 60, 50), torch.float32, x0.device).data_ptr() == first
+    assert workspace.take("attention0", (1, 30, 50), torch.float64, x0.device).data_ptr() == first
+    # Each slot holds its largest matrix: image 0's self (90 x 90), image 1's cross (70 x 90), 4 heads.
+    assert workspace.nbytes() == 4 * 4 * (90 * 90 + 70 * 90)
+    # The probabilities themselves are still there for whoever asks.
+    assert ref_att.self0.shape == (1, 4, 90, 90)
+    assert torch.allclose(model.block(0, x0, x1)[2].cross0, ref_att.cross0, atol=1e-6)
+
+
+def test_fast_is_a_setting_not_part_of_the_weights(tmp_path) -> None:
+    model = IMP(IMPConfig(num_blocks=2))
+    assert "fast" not in model.config.to_dict()
+    save_model(model, tmp_path / "w.pt")
+    loaded = load_model(tmp_path / "w.pt")
+    assert loaded.config.fast is True and list(loaded.state_dict()) == list(model.state_dict())
+    with pytest.raises(ImpError, match="fast must be true or false"):
+        IMPConfig.from_dict({**model.config.to_dict(), "fast": "yes"})
+
+
+def test_shipped_weights_load_unchanged() -> None:
+    from impcli.pipeline.matcher import find_matcher_weights
+
+    path = find_matcher_weights("rootsift")
+    blob = torch.load(path, weights_only=True)
+    model = load_model(path)
+    assert model.config.to_dict() == blob["config"]
+    for name, tensor in blob["state_dict"].items():
+        assert torch.equal(model.state_dict()[name], tensor), name
+
+
+@pytest.fixture(scope="module")
+def example_pair_features(herzjesu):
+    """RootSIFT features of the 640 px example pair, enough keypoints for EIMP to prune."""
+    matcher = Matcher(max_keypoints=1024, resize=None, threads=1)
+    return matcher.extract(herzjesu[0]), matcher.extract(herzjesu[1])
+
+
+@pytest.mark.parametrize("mode", ["imp", "eimp"])
+def test_fast_and_reference_kernels_give_the_same_matches(mode: str, example_pair_features) -> None:
+    f0, f1 = example_pair_features
+    results = {kernels: Matcher(mode=mode, resize=None, threads=1, kernels=kernels).match_features(f0, f1)
+               for kernels in ("reference", "fast")}
+    fast, reference = results["fast"], results["reference"]
+    assert np.array_equal(fast.matches, reference.matches)
+    assert np.allclose(fast.scores, reference.scores, atol=1e-4)
+    assert [it.get("keypoints0") for it in fast.iterations] == [it.get("keypoints0") for it in reference.iterations]
+    assert fast.config["kernels"] == "fast" and reference.config["kernels"] == "reference"
+
+
+def test_bf16_runs_and_is_recorded(example_pair_features) -> None:
+    f0, f1 = (top_n(f, 256) for f in example_pair_features)
+    fp32 = Matcher(resize=None, threads=1, precision="fp32").match_features(f0, f1)
+    bf16 = Matcher(resize=None, threads=1, precision="bf16").match_features(f0, f1)
+    assert fp32.config["precision_used"] == "fp32" and bf16.config["precision_used"] == "bf16"
+    same = set(map(tuple, fp32.matches)) & set(map(tuple, bf16.matches))
+    assert len(same) >= 0.9 * len(fp32.matches) > 0
+    with pytest.raises(ImpError, match="unknown precision"):
+        MatcherOptions(precision="fp16")
+
+
+# --- threads and precision rules -------------------------------------------------------------------
+
+
+def test_default_threads(monkeypatch) -> None:
+    for name in devices.THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    assert devices.default_threads(cpus=2, busy=0, torch_default=2) == 2
+    assert devices.default_threads(cpus=2, busy=1, torch_default=2) == 1
+    assert devices.default_threads(cpus=2, busy=7, torch_default=2) == 1  # never below one
+    assert devices.default_threads(cpus=16, busy=2, torch_default=8) == 6  # physical cores cap
+    assert devices.default_threads(cpus=4, busy=0, torch_default=8) == 4  # affinity mask cap
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert devices.default_threads(cpus=2, busy=0, torch_default=2) is None  # the user chose
+    assert 1 <= devices.usable_cpus() and devices.busy_cpus() >= 0
+
+
+def test_explicit_threads_reach_torch() -> None:
+    before = torch.get_num_threads()
+    try:
+        assert devices.set_threads(1) == 1 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_precision_rules(monkeypatch) -> None:
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert devices.resolve_precision("fp32", cpu) == torch.float32
+    assert devices.resolve_precision("bf16", cpu) == torch.bfloat16  # asked for: runs, emulated if need be
+    monkeypatch.setattr(devices, "cpu_has_fast_bf16", lambda: False)
+    assert devices.resolve_precision(None, cpu) == devices.resolve_precision("auto", cpu) == torch.float32
+    monkeypatch.setattr(devices, "cpu_has_fast_bf16", lambda: True)
+    assert devices.resolve_precision("auto", cpu) == torch.bfloat16
+    assert devices.resolve_precision("auto", cuda) == torch.float32  # untested on a GPU
+    with pytest.raises(ImpError, match="unknown precision"):
+        devices.resolve_precision("fp16", cpu)
+
+
+def test_bf16_detection_reads_the_cpu_flags_without_torch_probes(monkeypatch) -> None:
+    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.delattr(torch.cpu, name, raising=False)
+    monkeypatch.setattr(devices, "_cpu_flags", lambda: {"avx512f", "amx_bf16"})
+    assert devices.cpu_has_fast_bf16()
+    monkeypatch.setattr(devices, "_cpu_flags", lambda: {"avx512f", "avx512bw"})
+    assert not devices.cpu_has_fast_bf16()
+
+
+# --- the benchmark with both paths -------------------------------------------------------------------
+
+
+def test_benchmark_times_both_kernels_interleaved(herzjesu, random_weights) -> None:
+    from impcli.evaluation.benchmark import run_benchmark
+
+    report = run_benchmark(*herzjesu, keypoints=[128], modes=["imp", "eimp"], runs=2, threads=1,
+                           weights=random_weights, extractors=[], kernels=["fast", "reference"])
+    assert [(r.mode, r.kernels) for r in report.rows] == [("imp", "fast"), ("imp", "reference"),
+                                                          ("eimp", "fast"), ("eimp", "reference")]
+    assert all(len(r.runs_s) == 2 and r.cpu_s > 0 for r in report.rows)
+    assert report.speedup("imp", 128) > 0 and report.speedup("imp-all", 128) is None
+    assert report.row("imp", 128, "fast").matches == report.row("imp", 128, "reference").matches
+    assert report.precision == "fp32" or cpu_bf16()
+    with pytest.raises(ImpError, match="unknown kernels"):
+        run_benchmark(*herzjesu, keypoints=[64], modes=["imp"], runs=1, threads=1, weights=random_weights,
+                      extractors=[], kernels=["quick"])
+
+
+def cpu_bf16() -> bool:
+    return devices.cpu_has_fast_bf16()
+
+
+def test_bench_command_shows_the_speed_up(herzjesu, random_weights) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["bench", *map(str, herzjesu), "--keypoints", "64", "--modes", "imp", "--runs",
+                                      "1", "--threads", "1", "--weights", str(random_weights), "--extractors", "none",
+                                      "--kernels", "fast,reference", "--precision", "fp32"])
+    assert result.exit_code == 0, result.output
+    assert "speed-up" in result.output and "reference" in result.output and "fp32" in result.output
