@@ -229,6 +229,18 @@ def test_default_threads(monkeypatch) -> None:
     assert 1 <= devices.usable_cpus() and devices.busy_cpus() >= 0
 
 
+def test_the_measured_default_is_kept_for_the_process(monkeypatch) -> None:
+    for name in devices.THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(devices, "_chosen", [])
+    monkeypatch.setattr(devices, "usable_cpus", lambda: 2)
+    monkeypatch.setattr(devices, "_TORCH_THREADS", 2)
+    monkeypatch.setattr(devices, "busy_cpus", lambda: 0)
+    assert devices.default_threads() == 2
+    monkeypatch.setattr(devices, "busy_cpus", lambda: 1)  # e.g. this process's own work since
+    assert devices.default_threads() == 2
+
+
 def test_explicit_threads_reach_torch() -> None:
     before = torch.get_num_threads()
     try:

@@ -48,21 +48,38 @@ def busy_cpus() -> int:
         return 0
 
 
+#: torch's own thread count when this module was imported (the physical cores, or what the
+#: user set), before any default of ours replaced it.
+_TORCH_THREADS = torch.get_num_threads()
+#: The default, worked out once per process (see `default_threads`).
+_chosen: list[int] = []
+
+
 def default_threads(cpus: int | None = None, busy: int | None = None, torch_default: int | None = None) -> int | None:
     """The thread count a matcher uses when none is given, or None to leave torch's alone.
 
     min(usable CPUs, torch's own default (the physical cores)) less the CPUs other processes
     keep busy, at least 1. torch's OpenMP threads wait for each other at every operation: one
     of them descheduled by another process stalls the rest, and on this project's 2-core machine
-    with another job running, 2 threads ran the matcher 1.5-2.5x slower than 1 (README, Speed).
+    with other jobs running, 2 threads ran the matcher up to 2.5x slower than 1 (README, Speed).
     None when OMP_NUM_THREADS or MKL_NUM_THREADS is set: the user has chosen.
+
+    Without arguments the answer is worked out at the first call and kept for the process: a
+    later matcher in the same run (imp eval builds one per method) would otherwise count this
+    process's own work as other processes' load.
     """
     if any(os.environ.get(name) for name in THREAD_VARIABLES):
         return None
+    measured = cpus is None and busy is None and torch_default is None
+    if measured and _chosen:
+        return _chosen[0]
     cpus = usable_cpus() if cpus is None else cpus
     busy = busy_cpus() if busy is None else busy
-    torch_default = torch.get_num_threads() if torch_default is None else torch_default
-    return max(1, min(cpus, torch_default) - busy)
+    torch_default = _TORCH_THREADS if torch_default is None else torch_default
+    threads = max(1, min(cpus, torch_default) - busy)
+    if measured:
+        _chosen.append(threads)
+    return threads
 
 
 def set_threads(threads: int | None) -> int:

@@ -180,14 +180,16 @@ def run_loop(
         # Sets only shrink: once pooling can remove nothing from either set, EIMP does what IMP
         # does rather than score, match and estimate for nothing.
         prunes = pooling and (prunable(len(keep0), floor) or prunable(len(keep1), floor))
-        # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP, and then the fast
-        # path never forms them); the full attention matrices are 4 x N^2 floats each, 1 GB apiece
-        # at 8k keypoints.
-        with _blocks_in(precision, device):
-            x0, x1, attention = model.block(t, x0, x1, scores_of if prunes else None, fast, workspace)
-        x0, x1 = x0.float(), x1.float()
         is_last = t == num_blocks - 1
         pose_block = t + 1 >= opts.first_pose_block
+        # Keep only what pooling reads: per-key scores (EIMP) or nothing (IMP, and the fast path's
+        # last block, after which nothing pools; then the fast path never forms the matrices); the
+        # full attention matrices are 4 x N^2 floats each, 1 GB apiece at 8k keypoints.
+        with _blocks_in(precision, device):
+            keep = scores_of if prunes and not (fast and is_last) else None
+            x0, x1, attention = model.block(t, x0, x1, keep, fast, workspace)
+        x0, x1 = x0.float(), x1.float()
+
         if not (prunes or is_last or pose_block):
             # Nothing reads this block's matches: IMP skips its Sinkhorn (half a block's time).
             entry["time_s"] = time.perf_counter() - start
