@@ -178,6 +178,11 @@ def test_the_command_reuses_the_reconstruction_resumes_and_refuses_overwrites(ti
     more = runner.invoke(cli, [*args[:-1], "--force", "--steps", "2"])  # more steps continue the run
     assert more.exit_code == 0, more.output
     assert "resumed from" in more.output and json.loads((root / "cli" / "w.json").read_text())["training"]["resumed_at"] == 1
+    # A run that resumes must train on the pairs it started with (here: the record of them differs).
+    split = root / "cli" / "w.finetune" / "split.json"
+    split.write_text(split.read_text().replace('"dropped_pairs": ', '"dropped_pairs": 1'))
+    moved = runner.invoke(cli, [*args, "--force"])
+    assert moved.exit_code == 1 and "the labelled pairs changed" in moved.output
 
 
 def test_too_few_pairs_say_how_many_were_labelled_and_what_is_needed(tiny_run, random_weights: Path) -> None:

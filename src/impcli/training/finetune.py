@@ -379,10 +379,10 @@ def finetune(photos: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], 
     caches = {scene: _load(run_dir / "labels" / scene) for scene in labelled}
     usable = [p for p in split.train if _trainable(caches[p.scene][p.index])]
     _check_counts(split, usable, scenes, cfg)
+    _check_split(run_dir, split)  # before the pairs of a run that resumes are replaced
     train_dir, heldout_dir = run_dir / "split" / "train", run_dir / "split" / "heldout"
     _write_pairs(train_dir, [caches[p.scene][p.index] for p in usable], [p.scene for p in usable], cfg)
     _write_pairs(heldout_dir, [caches[p.scene][p.index] for p in split.heldout], [p.scene for p in split.heldout], cfg)
-    _check_split(run_dir, split)
     progress.advance()
     progress.update("")
     say(f"split: {_count(len(split.heldout), 'held-out pair')} among "
