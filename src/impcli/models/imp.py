@@ -208,19 +208,32 @@ class MessagePass(nn.Module):
         b, m, d = source.shape
         return self.value(source).view(b, m, self.heads, d // self.heads).transpose(1, 2)
 
-    def update(self, x: torch.Tensor, message: torch.Tensor) -> torch.Tensor:
-        """x plus the residual of the per-head messages (B, H, N, D/H)."""
-        b, n, d = x.shape
-        message = message.transpose(1, 2).reshape(b, n, d)
-        return x + self.mlp(torch.cat([x, self.merge(message)], -1))
+    def update(self, x: torch.Tensor, message: torch.Tensor, fast: bool = False) -> torch.Tensor:
+        """x plus the residual of the per-head messages (B, H, N, D/H).
 
-    def forward(self, x: torch.Tensor, source: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
-        return self.update(x, prob @ self.values(source))
+        fast (float32 inference): the merge layer folded into the MLP's first layer,
+        W [x || merge(m)] + c = W_x x + (W_m M) m + (W_m b + c), which saves a linear layer, the
+        concatenation and a copy per pass; the same update to float32 rounding.
+        """
+        b, n, d = x.shape
+        message = message.transpose(1, 2).reshape(b * n, d)
+        if not (fast and x.dtype == torch.float32 and not torch.is_grad_enabled()
+                and not torch.is_autocast_enabled(x.device.type)):
+            return x + self.mlp(torch.cat([x, self.merge(message.view(b, n, d))], -1))
+        first, norm, relu, last = self.mlp
+        w_x, w_m = first.weight[:, :d], first.weight[:, d:]
+        hidden = torch.addmm(torch.addmv(first.bias, w_m, self.merge.bias), x.reshape(b * n, d), w_x.t())
+        hidden.addmm_(message, (w_m @ self.merge.weight).t())
+        hidden = norm(hidden).relu_()
+        return x + last(hidden).view(b, n, d)
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor, prob: torch.Tensor, fast: bool = False) -> torch.Tensor:
+        return self.update(x, prob @ self.values(source), fast)
 
     def fused(self, x: torch.Tensor, source: torch.Tensor, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """`forward` with the probabilities of (q, k) never materialised (fused attention, which
         on the CPU works in tiles that stay in cache); the same update to float32 rounding."""
-        return self.update(x, F.scaled_dot_product_attention(q, k, self.values(source)))
+        return self.update(x, F.scaled_dot_product_attention(q, k, self.values(source)), fast=True)
 
 
 class SharedAttention(nn.Module):
@@ -262,7 +275,7 @@ class SharedAttention(nn.Module):
         a0 = self.attention.probabilities(q0, k0, fast, out0)
         a1 = self.attention.probabilities(q1, k1, fast, out1)
         for message_pass in self.passes:
-            x0, x1 = message_pass(x0, src0, a0), message_pass(x1, src1, a1)
+            x0, x1 = message_pass(x0, src0, a0, fast), message_pass(x1, src1, a1, fast)
             src0, src1 = (x1, x0) if self.cross else (x0, x1)
         return x0, x1, a0, a1
 

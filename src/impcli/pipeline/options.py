@@ -78,8 +78,9 @@ class MatcherOptions:
                              minimum=1)
     device: str = option("cpu", "auto uses CUDA when available.", cli_choices=DEVICES, cli_default="auto")
     threads: int | None = option(
-        None, "CPU threads for torch and OpenCV (default: the cores this process may use, less those other "
-              "processes keep busy, at least 1; impcli.devices.default_threads).", minimum=1)
+        None, "CPU threads for torch and OpenCV. Default: the CPUs this process may use, less those other "
+              "processes keep busy (1-minute load), at least 1; with OMP_NUM_THREADS set, torch's choice. On a "
+              "machine shared with other jobs, more threads than free cores run slower, not faster.", minimum=1)
     # None (auto) resolves per machine (impcli.devices.resolve_precision); a result's config
     # records what ran as precision_used. The default is None, not "auto", so that stores made
     # before the option existed still resume.
