@@ -166,7 +166,8 @@ class BaselineMethod:
             x0, x1 = f0.keypoints[matches[:, 0]], f1.keypoints[matches[:, 1]]
             threshold = ransac_threshold_px(f0.image_size, f1.image_size, self.options.ransac_threshold)
             estimate = estimate_pose(
-                x0, x1, f0.image_size, f1.image_size, K0, K1, threshold, self.options.ransac_confidence
+                x0, x1, f0.image_size, f1.image_size, K0, K1, threshold, self.options.ransac_confidence,
+                refine=self.options.refine_pose,
             )
             R, t = estimate.geometry.R, estimate.geometry.t
             if estimate.geometry.flag:

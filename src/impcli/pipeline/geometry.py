@@ -14,9 +14,11 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from ..geometry.epipolar import essential_from_pose, fundamental_from_essential, normalize_F, pixels_to_normalized
 from ..geometry.pose import default_intrinsics
 from ..robust import TwoViewGeometry, estimate_essential, estimate_fundamental
 from ..robust.degeneracy import Degeneracy, diagnose
+from ..robust.refine import refine_relative_pose
 
 
 @dataclass
@@ -53,6 +55,24 @@ def _pose_from_prior(geometry: TwoViewGeometry, x0, x1, size0, size1) -> tuple[n
     return R, t.ravel()
 
 
+def refined(geometry: TwoViewGeometry, x0: np.ndarray, x1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+            threshold_px: float) -> TwoViewGeometry:
+    """The calibrated estimate with R, t refit on all its inliers (robust.refine), E and F rebuilt.
+
+    The Cauchy scale is the estimator's threshold in normalised units, so inliers near the
+    threshold pull less than well-fitting ones. The inlier mask stays the estimator's.
+    """
+    if geometry.R is None or geometry.t is None:
+        return geometry
+    inl = geometry.inliers
+    focal = float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
+    n0 = pixels_to_normalized(np.asarray(x0, np.float64)[inl], K0)
+    n1 = pixels_to_normalized(np.asarray(x1, np.float64)[inl], K1)
+    R, t = refine_relative_pose(geometry.R, geometry.t, n0, n1, scale=threshold_px / focal)
+    E = essential_from_pose(R, t)
+    return replace(geometry, R=R, t=t, E=E, F=normalize_F(fundamental_from_essential(E, K0, K1)))
+
+
 def estimate_pose(
     x0: np.ndarray,
     x1: np.ndarray,
@@ -63,6 +83,7 @@ def estimate_pose(
     threshold_px: float,
     confidence: float,
     fall_back_to_F: bool = True,
+    refine: bool = False,
 ) -> PoseEstimate:
     """F by MAGSAC++ (and E, R, t when K0 and K1 are known); never raises on degenerate input.
 
@@ -71,12 +92,15 @@ def estimate_pose(
     estimated directly (E, R, t None; flag "essential_<reason>" says why E failed). The loop
     between blocks passes False: its estimates test convergence and gate pooling, which a
     pose-less F cannot do for the convergence test, and which the shipped figures were
-    measured without.
+    measured without. `refine` refits a calibrated pose on all its inliers (``refined``): the
+    final estimate does, the loop's convergence tests do not.
     """
     if (K0 is None) != (K1 is None):
         raise ValueError("give both K0 and K1, or neither")
     if K0 is not None:
         geometry = estimate_essential(x0, x1, K0, K1, threshold_px=threshold_px, confidence=confidence)
+        if refine:
+            geometry = refined(geometry, x0, x1, K0, K1, threshold_px)
         if geometry.F is not None or not fall_back_to_F:
             return PoseEstimate(geometry, geometry.R, geometry.t, from_prior=False)
         fallback = estimate_fundamental(x0, x1, threshold_px=threshold_px, confidence=confidence)

@@ -136,7 +136,7 @@ class Matcher:
         x1 = feats1.keypoints[matches[:, 1]] if len(matches) else np.zeros((0, 2), np.float32)
         threshold = ransac_threshold_px(feats0.image_size, feats1.image_size, self.options.ransac_threshold)
         final = estimate_pose(x0, x1, feats0.image_size, feats1.image_size, K0, K1, threshold,
-                              self.options.ransac_confidence)
+                              self.options.ransac_confidence, refine=self.options.refine_pose)
         # A model can fit and determine nothing (the same image twice, a pure rotation): say so.
         g, degeneracy = without_degeneracy(final.geometry, x0, x1, threshold, K0, K1)
         reasons: dict[str, str] = {}

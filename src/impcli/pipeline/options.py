@@ -140,6 +140,10 @@ class MatcherOptions:
         1.0, "Robust estimator threshold in pixels at 640 px, scaled with image size.", minimum=0.0, min_open=True)
     ransac_confidence: float = option(0.9999, "Robust estimator confidence.", minimum=0.0, maximum=1.0,
                                       min_open=True)
+    # RANSAC's pose is its best sample's; refit on every inlier it lifted dev pose AUC@10 on
+    # strecha_wide and rgbd by 0.6 and 1.3 (README, Accuracy).
+    refine_pose: bool = option(True, "With intrinsics: refit the final R, t on all inliers (robust Sampson "
+                                     "least squares).", off_help="Report the robust estimator's R, t as it is.")
 
     def __post_init__(self) -> None:
         if self.resize == 0:
