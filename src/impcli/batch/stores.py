@@ -211,6 +211,24 @@ class _H5Store:
             del f[key]
         return f.create_group(key)
 
+    def _copy_group(self, source: "_H5Store", key: str, hloc_path: str) -> None:
+        """Copy the complete group `key` of `source` (same kind, same settings) here, bit for bit.
+
+        For merging the shards of a distributed run: a copy, not a read and a write, so that
+        every dataset and attribute stays exactly as the shard wrote it. The one HDF5 copy call
+        runs with signals held back, as every other write does.
+        """
+        if type(source) is not type(self) or source.settings != self.settings:
+            raise ImpError(f"{source.path} was made with other settings than {self.path}; it cannot be merged")
+        with _open_h5(source.path, "r") as src:
+            if key not in src or _is_link(src, key) or not src[key].attrs.get(COMPLETE, False):
+                raise ImpError(f"{source.path} has no complete {key}")
+            with self._writing() as f:
+                if key in f:
+                    del f[key]
+                f.copy(src[key], f, name=key)
+                _link_for_hloc(f, hloc_path, key)
+
 
 def _check_same_settings(path: Path, stored: dict[str, Any], wanted: dict[str, Any]) -> None:
     differing = [k for k in sorted(set(stored) | set(wanted)) if stored.get(k) != wanted.get(k)]
@@ -261,6 +279,10 @@ class FeatureStore(_H5Store):
                 descriptors=g["descriptors"][()].T,
                 image_size=(width, height),
             )
+
+    def copy_from(self, source: "FeatureStore", name: str) -> None:
+        """Copy image `name` from another features file made with the same settings (a shard)."""
+        self._copy_group(source, escape_name(name), name)
 
     def names(self) -> list[str]:
         """Names of the images whose features are complete."""
@@ -323,6 +345,10 @@ class MatchStore(_H5Store):
             for k in _JSON_ATTRS:
                 out[k] = json.loads(g.attrs[k])
             return out
+
+    def copy_from(self, source: "MatchStore", name0: str, name1: str) -> None:
+        """Copy pair (name0, name1) from another matches file made with the same settings (a shard)."""
+        self._copy_group(source, pair_key(name0, name1), hloc_pair_name(name0, name1))
 
     def pairs(self) -> list[tuple[str, str]]:
         """The complete pairs, as (name0, name1)."""
