@@ -25,6 +25,7 @@ from .common import (
     stdout_console,
     user_errors,
 )
+from .cluster import cluster_engine, cluster_options, pop_cluster_options
 from .progress import RichStages, stage_bars
 
 if TYPE_CHECKING:
@@ -36,6 +37,8 @@ Examples:
   imp batch pairs.txt --images scene/ --out results/
   imp batch pairs_with_gt.txt --images scene/ --out results/ --json-dir results/json
   imp batch pairs.txt --images scene/ --out results/ --colmap results/database.db
+  imp batch pairs.txt --images scene/ --out results/ --workers 4
+  imp batch pairs.txt --images /shared/scene --out /shared/out --scheduler tcp://head:8786
 
 \b
 PAIRS holds one pair per line, 'name0 name1' (hloc), or SuperGlue's pairs_with_gt
@@ -50,6 +53,11 @@ Rerunning the same command skips finished images and pairs. Pairs that fail
 (missing or unreadable image, a name outside --images) are listed in
 OUTDIR/failures.txt with the reason, in pairs-file format, and the exit status
 is 2. One run at a time per OUTDIR: a second one exits at once, naming the first.
+
+\b
+--workers N (local processes) or --scheduler ADDRESS (a running Dask cluster)
+split the work into shards run as Dask tasks; the files written are the same.
+A rerun merges the shards an interrupted run finished and does the rest.
 """
 
 
@@ -64,16 +72,19 @@ is 2. One run at a time per OUTDIR: a second one exits at once, naming the first
 @click.option("--colmap", default=None, metavar="DATABASE.db",
               help="Also write a COLMAP database (needs pycolmap); rebuilt at the end of each run.")
 @matcher_options
+@cluster_options
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or summary; only errors.")
 @user_errors
 def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, colmap: str | None,
           quiet: bool, **kwargs: Any) -> None:
     """Match every pair of a pairs file; resumable, with a feature cache."""
     from ..errors import ImpError
+    from ..pipeline.options import MatcherOptions
     from ..batch import (FAILURES_FILE, FEATURES_FILE, MATCHES_FILE, BatchCounts, as_entries, export_colmap,
                          output_lock, run_batch)
 
     options = pop_matcher_options(kwargs)
+    cluster = pop_cluster_options(kwargs)
     entries = as_entries(pairs_file)
     if not entries:
         raise ImpError(f"no pairs in {pairs_file}")
@@ -92,11 +103,14 @@ def batch(pairs_file: str, images_dir: str, out_dir: str, json_dir: str | None, 
 
     counts = BatchCounts()
     features, matches = out / FEATURES_FILE, out / MATCHES_FILE
-    with output_lock(out):  # before loading the model: a second run on OUTDIR stops at once
-        matcher = build_matcher(options)
+    # The lock first, before a cluster or the model: a second run on OUTDIR stops at once.
+    with output_lock(out), cluster_engine(**cluster, quiet=quiet) as engine:
+        # On a cluster the workers load the model; the client only needs its settings.
+        matcher = build_matcher(options) if engine is None else MatcherOptions(**options)
+        run = run_batch if engine is None else engine.run_batch
         try:
             with sigterm_as_interrupt(), stage_bars(quiet) as bars:
-                run_batch(entries, images, out, matcher, json_dir=json_dir, progress=RichStages(bars), counts=counts)
+                run(entries, images, out, matcher, json_dir=json_dir, progress=RichStages(bars), counts=counts)
         except KeyboardInterrupt:
             done = counts.skipped + counts.matched
             fail(f"interrupted after {done} of {len(entries)} pairs; rerun the same command to resume",

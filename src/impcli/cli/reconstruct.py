@@ -11,6 +11,7 @@ from typing import Any
 
 import click
 
+from .cluster import cluster_engine, cluster_options, pop_cluster_options
 from .common import (EXIT_INTERRUPTED, fail, matcher_options, parse_intrinsics, pop_matcher_options, stdout_console,
                      user_errors)
 
@@ -21,6 +22,7 @@ Examples:
   imp reconstruct photos/ --out model/ --pairs retrieval:20 --mode eimp
   imp reconstruct frames/ --out model/ --pairs sequential:10 --camera shared
   imp reconstruct photos/ --out model/ --K 1380,1382,760,503 --mapper global
+  imp reconstruct /shared/photos --out /shared/model --scheduler tcp://head:8786
 
 \b
 --pairs: exhaustive (every pair; up to a few hundred images), sequential:N (each
@@ -53,6 +55,7 @@ the features and matches already done.
               help="pycolmap's incremental mapper or its global one (GLOMAP).")
 @click.option("--mapper-threads", type=int, default=-1, show_default=True, help="Mapper threads (-1: all).")
 @matcher_options
+@cluster_options
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or summary; only errors.")
 @user_errors
 def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: str, K_value: str | None,
@@ -73,12 +76,12 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
     )
     mapping = MapperOptions(mapper=mapper, threads=mapper_threads)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with output_lock(out_dir):
+    with output_lock(out_dir), cluster_engine(**pop_cluster_options(kwargs), quiet=quiet) as engine:
         matcher = build_matcher(pop_matcher_options(kwargs))
         try:
             with sigterm_as_interrupt(), stage_bars(quiet) as bars:
                 run = reconstruct(images, out_dir, matcher, pairs=pairs, cameras=cameras, mapper=mapping,
-                                  progress=RichStages(bars))
+                                  progress=RichStages(bars), engine=engine)
         except KeyboardInterrupt:
             fail("interrupted; rerun the same command to resume from the features and matches done",
                  EXIT_INTERRUPTED)

@@ -131,11 +131,14 @@ def _done(progress: Progress) -> None:
 
 def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], matcher: MatcherLike = None, *,
                 pairs: str | PairsSpec = "exhaustive", cameras: CameraOptions = CameraOptions(),
-                mapper: MapperOptions = MapperOptions(), progress: Progress | None = None) -> ReconstructionRun:
+                mapper: MapperOptions = MapperOptions(), progress: Progress | None = None,
+                engine: Any = None) -> ReconstructionRun:
     """Reconstruct the images under `images` into OUT; see the module docstring for the stages.
 
     `matcher` is a Matcher, MatcherOptions or keyword arguments for one (IMP or EIMP).
     Images that fail to load or register are listed, not fatal; no model is an ImpError.
+    `engine` runs stages 1 and 3: anything with the batch engine's `extract` and `match`
+    (such as :class:`impcli.cluster.ClusterEngine`); None runs them in this process.
     """
     import_pycolmap()  # before any matching: the last stage needs it
     progress = progress or NoProgress()
@@ -148,7 +151,8 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     counts = BatchCounts()
 
     start = time.perf_counter()
-    features = extract(folder, names, out, matcher, progress=progress, counts=counts)
+    run_extract, run_match = (extract, match) if engine is None else (engine.extract, engine.match)
+    features = run_extract(folder, names, out, matcher, progress=progress, counts=counts)
     clock.stage("features", start)
     usable = [name for name in names if name not in counts.bad_images]
     if len(usable) < 2:
@@ -174,7 +178,7 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     start = time.perf_counter()
     entries = _entries(chosen, priors)
     check_cached_intrinsics(out / MATCHES_FILE, entries)
-    matches = match(entries, features, out, matcher, images=folder, progress=progress, counts=counts)
+    matches = run_match(entries, features, out, matcher, images=folder, progress=progress, counts=counts)
     clock.stage("matching", start)
 
     start = time.perf_counter()
