@@ -33,7 +33,8 @@ def _parse(command: click.Command, args: list[str]) -> dict:
 def test_every_field_is_an_option_and_every_option_a_field(command: click.Command) -> None:
     params = _params(command)
     own = {"image0", "image1", "out", "as_json", "k0", "k1", "focal", "viz", "quiet", "help",
-           "pairs_file", "images_dir", "out_dir", "json_dir", "colmap"}
+           "pairs_file", "images_dir", "out_dir", "json_dir", "colmap",
+           "workers", "scheduler", "shard_size"}  # imp batch's cluster options (impcli.cluster)
     matcher_params = set(params) - own
     assert matcher_params == set(FIELDS), "every MatcherOptions field needs a CLI option, and only those"
     for name, param in params.items():
