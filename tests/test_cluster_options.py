@@ -85,3 +85,12 @@ def test_gpu_tasks_only_where_every_worker_declares_a_gpu():
     assert worker_summary(_Scheduler(gpu, {"nthreads": 4, "resources": {}})) == (2, 5, False)
     assert worker_summary(_Scheduler()) == (0, 0, False)
     assert dashboard_link(_Scheduler(gpu)) is None  # no bokeh, no dashboard
+
+
+def test_a_worker_with_another_matcher_refuses_to_work():
+    from impcli.cluster.tasks import _check_settings
+
+    _check_settings("matches", {"mode": "imp", "weights": "/w.pt"}, {"mode": "imp", "weights": "/w.pt"})
+    with pytest.raises(ImpError, match="its matches settings differ from the client's \\(weights: '/other.pt', "
+                                       "client '/w.pt'\\); every worker needs the same impcli and weights"):
+        _check_settings("matches", {"mode": "imp", "weights": "/other.pt"}, {"mode": "imp", "weights": "/w.pt"})
