@@ -254,10 +254,11 @@ def test_precision_rules(monkeypatch) -> None:
     assert devices.resolve_precision("fp32", cpu) == torch.float32
     assert devices.resolve_precision("bf16", cpu) == torch.bfloat16  # asked for: runs, emulated if need be
     monkeypatch.setattr(devices, "cpu_has_fast_bf16", lambda: False)
-    assert devices.resolve_precision(None, cpu) == devices.resolve_precision("auto", cpu) == torch.float32
+    assert devices.resolve_precision("auto", cpu) == torch.float32  # emulated bf16 is slower: not chosen
     monkeypatch.setattr(devices, "cpu_has_fast_bf16", lambda: True)
     assert devices.resolve_precision("auto", cpu) == torch.bfloat16
     assert devices.resolve_precision("auto", cuda) == torch.float32  # untested on a GPU
+    assert devices.resolve_precision(None, cpu) == torch.float32  # the default until bf16 is evaluated
     with pytest.raises(ImpError, match="unknown precision"):
         devices.resolve_precision("fp16", cpu)
 

@@ -118,11 +118,16 @@ def cpu_has_fast_bf16() -> bool:
 
 
 def resolve_precision(name: str | None, device: torch.device) -> torch.dtype:
-    """The dtype the network blocks run in: fp32, bf16, or auto (None): bf16 only on a CPU that
-    computes it natively. CUDA stays fp32 under auto: the bf16 path is untested on a GPU."""
-    if name in (None, "auto"):
+    """The dtype the network blocks run in: fp32 (also None, the default), bf16, or auto: bf16
+    only on a CPU that computes it natively, else fp32. CUDA stays fp32 under auto: the bf16
+    path is untested on a GPU.
+
+    auto is not the default: the development sets have not been evaluated in bf16 yet (README,
+    Speed), and a path is the default only once they are within 0.5 AUC@10 of float32.
+    """
+    if name == "auto":
         return torch.bfloat16 if device.type == "cpu" and cpu_has_fast_bf16() else torch.float32
-    if name == "fp32":
+    if name in (None, "fp32"):
         return torch.float32
     if name == "bf16":
         return torch.bfloat16

@@ -33,7 +33,7 @@ from .common import stdout_console, user_errors
                    "they replaced). Both: every mode is timed with each, runs interleaved, and the table gives the "
                    "speed-up.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None,
-              help="What the network blocks run in (default auto: bf16 only on a CPU with AMX or AVX-512 BF16).")
+              help="What the network blocks run in (default fp32; auto: bf16 only on a CPU with AMX or AVX-512 BF16).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the numbers here.")
 @user_errors
 def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors, extract_resize, extract_keypoints,

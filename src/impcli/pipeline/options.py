@@ -81,12 +81,13 @@ class MatcherOptions:
         None, "CPU threads for torch and OpenCV. Default: the CPUs this process may use, less those other "
               "processes keep busy (1-minute load), at least 1; with OMP_NUM_THREADS set, torch's choice. On a "
               "machine shared with other jobs, more threads than free cores run slower, not faster.", minimum=1)
-    # None (auto) resolves per machine (impcli.devices.resolve_precision); a result's config
-    # records what ran as precision_used. The default is None, not "auto", so that stores made
-    # before the option existed still resume.
+    # None is fp32 (impcli.devices.resolve_precision), and None rather than "fp32" so that stores
+    # made before the option existed still resume; a result's config records what ran as
+    # precision_used.
     precision: str | None = option(
-        None, "Network blocks in fp32, or bf16 (autocast; scores, Sinkhorn and poses stay fp32). Default auto: "
-              "bf16 only on a CPU with AMX or AVX-512 BF16, else fp32 (never bf16 on CUDA: untested on a GPU).",
+        None, "Network blocks in fp32 (default) or bf16 (autocast; scores, Sinkhorn and poses stay fp32); auto: "
+              "bf16 only on a CPU with AMX or AVX-512 BF16, else fp32, and fp32 on CUDA (bf16 untested on a GPU). "
+              "bf16 is not yet checked on the development sets (README, Speed).",
         choices=PRECISIONS)
     kernels: str | None = option(
         None, "fast (default): scaling-form Sinkhorn, fused attention where no probability is read, reused "
