@@ -17,6 +17,7 @@ from impcli.geometry.epipolar import (
     normalize_F,
     normalize_F_torch,
     pixels_to_normalized,
+    sampson_band_torch,
     sampson_distance,
     sampson_distance_matrix,
     sampson_distance_matrix_torch,
@@ -171,6 +172,37 @@ def test_sampson_torch_twins_match_numpy_and_batch():
     mat = sampson_distance_matrix_torch(Ft, x0t, x1t).numpy()
     np.testing.assert_allclose(mat, sampson_distance_matrix(F, x0, x1), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.diag(mat), ref, rtol=1e-9, atol=1e-12)
+
+
+def test_sampson_band_by_hand():
+    # F = [t]x for t = (1, 0, 0) (a pure sideways translation, identity intrinsics): epipolar
+    # lines are rows, x1^T F x0 = y0 - y1 and the Sampson distance is |y0 - y1| / sqrt(2).
+    F = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
+    x0 = torch.tensor([[10.0, 100.0], [300.0, 200.0]])
+    x1 = torch.tensor([[50.0, 100.0], [10.0, 102.0], [400.0, 203.0], [5.0, 300.0]])
+    band = sampson_band_torch(F, x0, x1, threshold=2.0)  # in the band: |dy| <= 2 sqrt(2) = 2.83
+    expected = torch.tensor([[True, True, False, False], [False, False, False, False]])
+    assert torch.equal(band, expected)  # (200, 203): 3 / sqrt(2) = 2.12, just outside
+    assert sampson_band_torch(F, x0, x1, threshold=2.2)[1, 2]
+
+
+def test_sampson_band_agrees_with_the_float64_distances():
+    # Real-looking F over ten decades of scale and image-sized coordinates: the float32
+    # conditioned test disagrees only where the distance is within 1e-4 of the threshold.
+    rng = np.random.default_rng(5)
+    disagreements = 0
+    for _ in range(10):
+        F = F_gt() * 10 ** rng.uniform(-5, 5)
+        x0 = torch.tensor(rng.uniform(0, 1024, (400, 2)))
+        x1 = torch.tensor(rng.uniform(0, 680, (300, 2)))
+        threshold = rng.uniform(1, 20)
+        dist = sampson_distance_matrix_torch(torch.tensor(F), x0, x1).sqrt()
+        band = sampson_band_torch(torch.tensor(F), x0.float(), x1.float(), threshold)
+        differ = band != (dist <= threshold)
+        disagreements += int(differ.sum())
+        assert (dist[differ] / threshold - 1).abs().max().item() < 1e-4 if differ.any() else True
+        assert band.sum() > 0
+    assert disagreements <= 2
 
 
 def test_sampson_is_finite_at_the_epipole():

@@ -17,7 +17,8 @@ from impcli import ImpError, Matcher
 from impcli import devices
 from impcli.evaluation.benchmark import top_n
 from impcli.models import sinkhorn as sk
-from impcli.models.imp import IMP, IMPConfig, _softmax_in_place, load_model, save_model
+from impcli.models.imp import (IMP, IMPConfig, KeyScores, _softmax_in_place, fused_key_scores, fused_key_scores_pay,
+                               load_model, save_model)
 from impcli.models.pooling import received_attention
 from impcli.models.sinkhorn import (column_argmax, log_optimal_transport, log_sinkhorn, mutual_matches,
                                     scaling_sinkhorn, sinkhorn)
@@ -305,3 +306,42 @@ def test_bench_command_shows_the_speed_up(herzjesu, random_weights) -> None:
                                       "--kernels", "fast,reference", "--precision", "fp32"])
     assert result.exit_code == 0, result.output
     assert "speed-up" in result.output and "reference" in result.output and "fp32" in result.output
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("n, m", [(130, 77), (64, 200)])  # sizes off and on the bf16 padding bucket
+def test_fused_key_scores_equal_the_reduced_probabilities(dtype: torch.dtype, n: int, m: int) -> None:
+    g = torch.Generator().manual_seed(n + m)
+    # Rounded to `dtype` first, so that the reference (float32) sees the kernel's inputs.
+    q, k, v = (torch.randn(1, 4, size, 64, generator=g).mul(2).to(dtype) for size in (n, m, m))
+    out, scores = fused_key_scores(q, k, v)
+    q, k, v = q.float(), k.float(), v.float()
+    prob = ((q / 8) @ k.transpose(-1, -2)).softmax(-1)
+    want = received_attention(prob)
+    assert scores.shape == (m,) and scores.dtype == torch.float32
+    assert abs(float(scores.sum()) - 1) < 1e-5
+    # float32: the same sums to rounding; bfloat16: within its 8-bit mantissa, measured ~4e-3.
+    tolerance = 1e-5 if dtype == torch.float32 else 2e-2
+    assert float((scores - want).abs().max() / want.max()) < tolerance
+    assert float((out.float() - prob @ v).abs().max()) < (1e-5 if dtype == torch.float32 else 3e-2)
+
+
+@torch.no_grad()
+def test_a_bf16_block_asked_for_key_scores_never_forms_the_matrices() -> None:
+    model = IMP(IMPConfig(num_blocks=1)).eval()
+    torch.manual_seed(1)
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
+    data = random_inputs(150, 97)
+    x0 = model.encode(data["keypoints0"], data["scores0"], data["descriptors0"], data["size0"])
+    x1 = model.encode(data["keypoints1"], data["scores1"], data["descriptors1"], data["size1"])
+    ref0, ref1, ref = model.block(0, x0, x1, received_attention)  # float32, matrices formed
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert fused_key_scores_pay(x0.bfloat16())
+        y0, y1, got = model.block(0, x0, x1, KeyScores(fast=True))
+    for a, b in ((got.self0, ref.self0), (got.self1, ref.self1), (got.cross0, ref.cross0), (got.cross1, ref.cross1)):
+        assert a.dim() == 1 and a.shape == b.shape
+        assert float((a - b).abs().max() / b.max()) < 2e-2
+    assert float((y0.float() - ref0).abs().max() / ref0.abs().max()) < 3e-2
+    assert not fused_key_scores_pay(x0)  # float32 forms the matrices (quicker there)

@@ -18,7 +18,7 @@ from torch.nn import functional as F
 
 from ..errors import ImpError
 from ..safe_torch import load_tensors
-from .sinkhorn import log_optimal_transport, sinkhorn
+from .sinkhorn import ACCUMULATE, log_optimal_transport, sinkhorn
 from .workspace import Workspace
 
 
@@ -190,6 +190,106 @@ class Attention(nn.Module):
         return self.probabilities(*self.project(x, source), fast=fast)
 
 
+def received_attention(prob: torch.Tensor, fast: bool = False) -> torch.Tensor:
+    """Attention each key receives, averaged over heads and queries, normalised to sum 1.
+
+    prob: (1, H, N_queries, N_keys) -> (N_keys,), in float32 whatever the probabilities' type.
+    fast (float32 probabilities): the sums as one matrix-vector product, which reads the matrix
+    once in order (at 2k keypoints twice as quick as the reduction over two dimensions; the
+    scores agree to ~1e-6 of themselves).
+    """
+    h, queries, keys = prob.shape[1:]
+    if fast and prob.dtype == torch.float32 and prob[0].is_contiguous():
+        score = torch.mv(prob[0].view(h * queries, keys).t(), prob.new_ones(h * queries))
+    else:
+        score = prob[0].mean(dim=(0, 1), dtype=torch.float32)
+    return score / score.sum().clamp_min(1e-12)
+
+
+class KeyScores:
+    """The reduce EIMP's pooling asks of a block: `received_attention` of each attention matrix.
+
+    A block given this (rather than any other function) knows that only the per-key scores are
+    read, so in bfloat16 on the CPU it computes them with fused kernels and never forms the
+    matrices (`fused_key_scores`); otherwise it forms each matrix and reduces it.
+    """
+
+    def __init__(self, fast: bool = True):
+        self.fast = fast
+
+    def __call__(self, prob: torch.Tensor) -> torch.Tensor:
+        return received_attention(prob, self.fast)
+
+
+#: bfloat16 sets are padded to a multiple of this many keypoints for the fused CPU kernel (`_flash`).
+FLASH_BUCKET = 64
+
+
+def _flash(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+           scale: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """softmax(q k^T * scale) v and each query's log-sum-exp of those logits (float32), from
+    PyTorch's fused CPU kernel; scale 1/sqrt(d) unless given.
+
+    bfloat16: the kernel builds its matrix-unit code for each size it meets, and a call on a
+    size not seen before took 2-2.5x as long at 2k keypoints; every pair has its own sizes,
+    and EIMP's pooling makes new ones every block. So both sets are padded to a multiple of
+    FLASH_BUCKET: padded keys get a logit of -30000 through one extra channel (1 in every
+    query, 0 in real keys), padded queries are dropped. (Measured interleaved on varying
+    sizes, this paid for `fused_key_scores`, whose channel counts are unusual, and cost time
+    for plain fused attention, which therefore stays unpadded.)
+    """
+    scale = 1 / math.sqrt(q.shape[-1]) if scale is None else scale
+    flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+    if q.dtype != torch.bfloat16:
+        return tuple(flash(q, k, v, 0.0, False, scale=scale)[:2])
+    (b, h, n, d), m = q.shape, k.shape[2]
+    rows, cols = -(-n // FLASH_BUCKET) * FLASH_BUCKET, -(-m // FLASH_BUCKET) * FLASH_BUCKET
+    qp, kp, vp = q.new_zeros(b, h, rows, d + 1), k.new_zeros(b, h, cols, d + 1), v.new_zeros(b, h, cols, d + 1)
+    qp[..., :n, :d], kp[..., :m, :d], vp[..., :m, :d] = q, k, v
+    qp[..., d] = 1.0
+    kp[..., m:, d] = -30000.0 / scale
+    out, lse = flash(qp, kp, vp, 0.0, False, scale=scale)[:2]
+    return out[..., :n, :d], lse[..., :n]
+
+
+def _has_cpu_flash() -> bool:
+    return hasattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu")
+
+
+def fused_key_scores_pay(q: torch.Tensor) -> bool:
+    """Is `fused_key_scores` the quicker way to the key scores for these queries?
+
+    Only for bfloat16 on the CPU: there the fused kernels run on the matrix units, while a
+    formed bf16 matrix is softmaxed and reduced at memory speed (measured at 2k keypoints:
+    about 15 ms against 39 ms per layer and image). In float32 the fused kernel is compute-bound
+    and its two extra passes cost more than forming the matrix.
+    """
+    return q.dtype == torch.bfloat16 and q.device.type == "cpu" and not torch.is_grad_enabled() and _has_cpu_flash()
+
+
+def fused_key_scores(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The attention output softmax(q k^T / sqrt(d)) v and `received_attention` of those
+    probabilities, without forming the (B, H, N, M) matrix.
+
+    Key j receives sum_i exp(l_ij - lse_i), with l = q k^T / sqrt(d) and lse_i the log-sum-exp
+    of query i's row, which the first fused pass returns. That sum is itself a log-sum-exp: of
+    key j's logits against the queries, shifted by -lse_i. The shift rides in two extra
+    channels (lse split into a bfloat16 head and its remainder, so it keeps float32's
+    precision), and a second fused pass with the keys as queries returns log(sum) per key.
+    """
+    out, lse = _flash(q, k, v)
+    scale = 1 / math.sqrt(q.shape[-1])
+    c = torch.tensor(1 / scale, dtype=q.dtype).item()  # the extra query channel, exact in q's type
+    shift = lse / (c * scale)
+    head = shift.to(q.dtype)
+    rest = (shift - head.float()).to(q.dtype)
+    queries = torch.cat([k, k.new_full((*k.shape[:3], 2), c)], -1)
+    keys = torch.cat([q, -head[..., None], -rest[..., None]], -1)
+    _, lse_keys = _flash(queries, keys, torch.zeros_like(keys), scale=scale)
+    score = lse_keys[0].exp().sum(0)
+    return out, score / score.sum().clamp_min(1e-12)
+
+
 class MessagePass(nn.Module):
     """x <- x + MLP([x || merge(A @ V(source))]) for given attention probabilities A."""
 
@@ -250,7 +350,7 @@ class SharedAttention(nn.Module):
 
     def forward(
         self, x0: torch.Tensor, x1: torch.Tensor, probabilities: bool = True, fast: bool = True,
-        workspace: Workspace | None = None,
+        workspace: Workspace | None = None, key_scores: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Returns updated x0, x1 and the attention probabilities A0 (queries x0), A1 (queries x1).
 
@@ -259,9 +359,13 @@ class SharedAttention(nn.Module):
         matrix in both passes, only the values change), and A0, A1 come back as None.
         workspace (fast inference): A0, A1 are written into its slots "attention0" and "attention1",
         so they are valid only until the next layer that uses the same workspace.
+        key_scores (fast): only `received_attention` of A0, A1 will be read; where
+        `fused_key_scores_pay`, those (N,) scores come back in place of the matrices.
         """
         src0, src1 = (x1, x0) if self.cross else (x0, x1)
         (q0, k0), (q1, k1) = self.attention.project(x0, src0), self.attention.project(x1, src1)
+        if fast and key_scores and fused_key_scores_pay(q0):
+            return self._with_fused_key_scores(x0, x1, (q0, k0), (q1, k1))
         if fast and not probabilities:
             for message_pass in self.passes:
                 x0, x1 = message_pass.fused(x0, src0, q0, k0), message_pass.fused(x1, src1, q1, k1)
@@ -278,6 +382,18 @@ class SharedAttention(nn.Module):
             x0, x1 = message_pass(x0, src0, a0, fast), message_pass(x1, src1, a1, fast)
             src0, src1 = (x1, x0) if self.cross else (x0, x1)
         return x0, x1, a0, a1
+
+    def _with_fused_key_scores(self, x0, x1, qk0, qk1):
+        """`forward` for key_scores with fused kernels: the first pass also yields the scores."""
+        src0, src1 = (x1, x0) if self.cross else (x0, x1)
+        first, *rest = self.passes
+        m0, s0 = fused_key_scores(*qk0, first.values(src0))
+        m1, s1 = fused_key_scores(*qk1, first.values(src1))
+        x0, x1 = first.update(x0, m0, fast=True), first.update(x1, m1, fast=True)
+        for message_pass in rest:
+            src0, src1 = (x1, x0) if self.cross else (x0, x1)
+            x0, x1 = message_pass.fused(x0, src0, *qk0), message_pass.fused(x1, src1, *qk1)
+        return x0, x1, s0, s1
 
 
 @dataclass
@@ -319,17 +435,24 @@ class Block(nn.Module):
         full (N x N) matrices of the self layer are freed before the cross layer makes its own.
         reduce=None: the probabilities are not wanted (every field of the BlockAttention is None).
         workspace: memory the matrices are written into (both layers use the same), for a `reduce`
-        that keeps nothing of the matrix it is given (`pooling.received_attention`)."""
+        that keeps nothing of the matrix it is given (`KeyScores`, which a fused layer may
+        honour without forming the matrices at all)."""
         wanted = reduce is not None
         apply = reduce if reduce is not None else _discard
-        x0, x1, s0, s1 = self.self_attention(x0, x1, wanted, fast, workspace)
-        s0, s1 = apply(s0), apply(s1)
-        x0, x1, c0, c1 = self.cross_attention(x0, x1, wanted, fast, workspace)
-        return x0, x1, BlockAttention(s0, s1, apply(c0), apply(c1))
+        key_scores = isinstance(reduce, KeyScores)
+        x0, x1, s0, s1 = self.self_attention(x0, x1, wanted, fast, workspace, key_scores)
+        s0, s1 = _reduced(apply, s0), _reduced(apply, s1)
+        x0, x1, c0, c1 = self.cross_attention(x0, x1, wanted, fast, workspace, key_scores)
+        return x0, x1, BlockAttention(s0, s1, _reduced(apply, c0), _reduced(apply, c1))
 
 
 def _discard(_: torch.Tensor | None) -> None:
     return None
+
+
+def _reduced(apply: Callable[[torch.Tensor], Any], attention: torch.Tensor | None) -> Any:
+    """`apply` of an attention matrix; key scores (N,) that a fused layer made are kept as they are."""
+    return attention if attention is not None and attention.dim() == 1 else apply(attention)
 
 
 class MatchAssignment(nn.Module):
@@ -361,11 +484,13 @@ class MatchAssignment(nn.Module):
         return out
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor, iterations: int, fast: bool = True,
-                workspace: Workspace | None = None) -> torch.Tensor:
+                workspace: Workspace | None = None, accumulate: torch.dtype = ACCUMULATE) -> torch.Tensor:
         """Log assignment (B, m+1, n+1). With a workspace (fast inference), it lives in the slot
-        "assignment": valid until the next call with the same workspace."""
+        "assignment": valid until the next call with the same workspace. accumulate: the fast
+        Sinkhorn's kernel type (`models.sinkhorn.scaling_sinkhorn`)."""
         if fast and not torch.is_grad_enabled():
-            return sinkhorn(self.couplings(x0, x1, workspace), iterations, fast, workspace=workspace, overwrite=True)
+            return sinkhorn(self.couplings(x0, x1, workspace), iterations, fast, workspace=workspace, overwrite=True,
+                            accumulate=accumulate)
         return log_optimal_transport(self.scores(x0, x1), self.dustbin, iterations, fast)
 
 
@@ -398,10 +523,11 @@ class IMP(nn.Module):
         return self.blocks[index](x0, x1, reduce, self.config.fast if fast is None else fast, workspace)
 
     def assign(self, index: int, x0: torch.Tensor, x1: torch.Tensor, iterations: int | None = None,
-               fast: bool | None = None, workspace: Workspace | None = None) -> torch.Tensor:
+               fast: bool | None = None, workspace: Workspace | None = None,
+               accumulate: torch.dtype = ACCUMULATE) -> torch.Tensor:
         """Log assignment (B, m+1, n+1) of block `index` (`MatchAssignment.forward`)."""
         return self.assignments[index](x0, x1, iterations or self.config.sinkhorn_iterations,
-                                       self.config.fast if fast is None else fast, workspace)
+                                       self.config.fast if fast is None else fast, workspace, accumulate)
 
     def forward(self, data: dict[str, torch.Tensor], num_blocks: int | None = None) -> list[torch.Tensor]:
         """All blocks, for training: the log assignment after every block (attention not kept)."""

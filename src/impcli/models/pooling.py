@@ -8,24 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from .imp import BlockAttention
+from .imp import BlockAttention, received_attention  # noqa: F401 (received_attention re-exported)
 from .sinkhorn import matchability
-
-
-def received_attention(prob: torch.Tensor, fast: bool = False) -> torch.Tensor:
-    """Attention each key receives, averaged over heads and queries, normalised to sum 1.
-
-    prob: (1, H, N_queries, N_keys) -> (N_keys,), in float32 whatever the probabilities' type.
-    fast (float32 probabilities): the sums as one matrix-vector product, which reads the matrix
-    once in order (at 2k keypoints twice as quick as the reduction over two dimensions; the
-    scores agree to ~1e-6 of themselves).
-    """
-    h, queries, keys = prob.shape[1:]
-    if fast and prob.dtype == torch.float32 and prob[0].is_contiguous():
-        score = torch.mv(prob[0].view(h * queries, keys).t(), prob.new_ones(h * queries))
-    else:
-        score = prob[0].mean(dim=(0, 1), dtype=torch.float32)
-    return score / score.sum().clamp_min(1e-12)
 
 
 def _scores(attention: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,7 @@ from .workspace import Workspace
 #: by at most 1e-34 / 1e-20 = 1e-14 of itself, far below float32's resolution.
 SCALING_FLOOR = 1e-20
 
-#: What the fast Sinkhorn's matrix-vector products accumulate in (see `scaling_sinkhorn`).
+#: What the fast Sinkhorn's matrix-vector products accumulate in by default (`scaling_sinkhorn`).
 ACCUMULATE = torch.float64
 
 
@@ -51,19 +51,21 @@ def _log_marginals(couplings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
 
 
 def sinkhorn(couplings: torch.Tensor, iterations: int, fast: bool = True, *, workspace: Workspace | None = None,
-             overwrite: bool = False) -> torch.Tensor:
+             overwrite: bool = False, accumulate: torch.dtype = ACCUMULATE) -> torch.Tensor:
     """Sinkhorn on a (B, m+1, n+1) coupling matrix whose last row and column are the dustbins,
     with the balanced marginals of `log_optimal_transport`. -inf entries stay 0.
 
     fast (and no gradient asked for): `scaling_sinkhorn`, the same iteration with matrix-vector
     products, which hands over to `log_sinkhorn` by itself where it cannot keep float32
     precision; `workspace` and `overwrite` (the result written over `couplings`, which the
-    caller no longer needs) save it allocations. Otherwise (training, or fast=False):
+    caller no longer needs) save it allocations, `accumulate` is its kernel's type. Otherwise
+    (training, or fast=False):
     `log_sinkhorn`, the log-domain reference.
     """
     needs_grad = torch.is_grad_enabled() and couplings.requires_grad
     if fast and not needs_grad and iterations > 0 and min(couplings.shape[1:]) > 1:
-        log_p = scaling_sinkhorn(couplings, iterations, workspace=workspace, overwrite=overwrite)
+        log_p = scaling_sinkhorn(couplings, iterations, workspace=workspace, overwrite=overwrite,
+                                 accumulate=accumulate)
         if log_p is not None:
             return log_p
     return log_sinkhorn(couplings, iterations)
@@ -82,7 +84,7 @@ def log_sinkhorn(couplings: torch.Tensor, iterations: int) -> torch.Tensor:
 
 
 def scaling_sinkhorn(couplings: torch.Tensor, iterations: int, *, workspace: Workspace | None = None,
-                     overwrite: bool = False) -> torch.Tensor | None:
+                     overwrite: bool = False, accumulate: torch.dtype = ACCUMULATE) -> torch.Tensor | None:
     """`log_sinkhorn`'s iterates computed with one exponential of the matrix and then two
     matrix-vector products per iteration (the scaling-vector form), or None where float32
     could not hold them.
@@ -104,18 +106,20 @@ def scaling_sinkhorn(couplings: torch.Tensor, iterations: int, *, workspace: Wor
     """
     log_mu, log_nu, norm = _log_marginals(couplings)
     alpha = couplings.amax(2)  # (B, m+1): finite, the dustbin column is
-    # The products accumulate in float64: a float32 matrix-vector product sums its 2k-8k terms
-    # in order and loses ~1e-6 of each sum, ~2e-5 over ten iterations, twice what log_sinkhorn's
-    # float32 loses; in float64 the iterates stay within ~3e-6 of a float64 log_sinkhorn.
+    # The products accumulate in float64 by default: a float32 matrix-vector product sums its
+    # 2k-8k terms in order and loses ~1e-6 of each sum, ~2e-5 over ten iterations, twice what
+    # log_sinkhorn's float32 loses; in float64 the iterates stay within ~3e-6 of a float64
+    # log_sinkhorn. accumulate=float32 halves the memory read per product (at 2k, 24 ms
+    # against 49 ms) for callers whose scores carry less precision than that (bf16 blocks).
     shape = couplings.shape
-    kernel = (torch.empty(shape, dtype=ACCUMULATE, device=couplings.device) if workspace is None
-              else workspace.take("sinkhorn", shape, ACCUMULATE, couplings.device))
+    kernel = (torch.empty(shape, dtype=accumulate, device=couplings.device) if workspace is None
+              else workspace.take("sinkhorn", shape, accumulate, couplings.device))
     torch.sub(couplings, alpha.unsqueeze(2), out=kernel)
     beta = kernel.amax(1)  # (B, n+1)
     kernel.sub_(beta.unsqueeze(1)).exp_()
     kernel_t = kernel.transpose(1, 2)
-    log_mu, log_nu = log_mu.to(ACCUMULATE), log_nu.to(ACCUMULATE)
-    alpha, beta = alpha.to(ACCUMULATE), beta.to(ACCUMULATE)
+    log_mu, log_nu = log_mu.to(accumulate), log_nu.to(accumulate)
+    alpha, beta = alpha.to(accumulate), beta.to(accumulate)
     v = torch.zeros_like(log_nu)
     u = torch.zeros_like(log_mu)
     smallest = kernel.new_ones(())

@@ -8,17 +8,16 @@ from __future__ import annotations
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from functools import partial
 
 import numpy as np
 import torch
 
 from ..devices import resolve_precision
 from ..features.base import Features
-from ..geometry.epipolar import sampson_distance_matrix_torch
+from ..geometry.epipolar import sampson_band_torch
 from ..geometry.pose import pose_change
-from ..models.imp import IMP
-from ..models.pooling import adaptive_pooling, prunable, received_attention
+from ..models.imp import IMP, KeyScores
+from ..models.pooling import adaptive_pooling, prunable
 from ..models.sinkhorn import mutual_matches, sinkhorn
 from ..models.workspace import Workspace
 from .geometry import PoseEstimate, estimate_pose, ransac_threshold_px
@@ -61,22 +60,21 @@ def pose_guided_matches(
     renormalize: int = 0,
     fast: bool = True,
     workspace: Workspace | None = None,
+    accumulate: torch.dtype = torch.float64,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero the assignment where the Sampson distance under F exceeds threshold_px, match again.
 
     kpts (m, 2), (n, 2) in pixels. Only pairs within the epipolar band can come out.
     renormalize: Sinkhorn iterations on the gated matrix (0: the paper's plain mask); fast and
-    workspace: which Sinkhorn, and its memory (`models.sinkhorn.sinkhorn`).
+    workspace, accumulate: which Sinkhorn, its memory and kernel type (`models.sinkhorn.sinkhorn`).
     """
-    F_t = torch.as_tensor(F, dtype=torch.float64, device=kpts0.device)
-    dist_sq = sampson_distance_matrix_torch(F_t, kpts0.double(), kpts1.double())
+    band = sampson_band_torch(torch.as_tensor(F, device=kpts0.device), kpts0, kpts1, threshold_px)
     gated = log_assignment.clone()
-    inner = gated[0, :-1, :-1]
-    inner.masked_fill_(~(dist_sq <= threshold_px**2), float("-inf"))
+    gated[0, :-1, :-1].masked_fill_(~band, float("-inf"))
     if renormalize:
         # Transport again inside the band: mass that sat on pairs the pose rules out moves to
         # the pairs it allows (or the dustbin), instead of vanishing.
-        gated = sinkhorn(gated, renormalize, fast, workspace=workspace, overwrite=True)
+        gated = sinkhorn(gated, renormalize, fast, workspace=workspace, overwrite=True, accumulate=accumulate)
     return mutual_matches(gated, match_threshold)
 
 
@@ -143,12 +141,14 @@ def run_loop(
 
     precision: what the blocks run in (default: opts.precision resolved for the device). Under
     bf16 only the blocks autocast; the assignment scores, Sinkhorn, pooling's scores and the
-    poses stay float32.
+    poses stay float32, and Sinkhorn's kernel is float32 too (float64 under fp32 blocks: more
+    precision than bf16 scores carry costs twice the memory traffic).
     """
     device = next(model.parameters()).device
     cfg = model.config
     fast = opts.kernels != "reference"
     precision = precision or resolve_precision(opts.precision, device)
+    accumulate = torch.float64 if precision == torch.float32 else torch.float32
     theta_m = opts.theta_m(cfg.match_threshold)
     num_blocks = min(opts.num_blocks or cfg.num_blocks, cfg.num_blocks)
     images = _Images(feats0, feats1, K0, K1)
@@ -164,7 +164,7 @@ def run_loop(
     keep1 = torch.arange(len(feats1), device=device)
 
     workspace = Workspace()  # this call's large matrices, their memory reused by every block
-    scores_of = partial(received_attention, fast=fast)  # what pooling reads of each attention matrix
+    scores_of = KeyScores(fast)  # what pooling reads of each attention matrix
     trace: list[dict] = []
     pose: PoseEstimate | None = None
     guide: PoseEstimate | None = None  # the estimate pose-guided matching gates with
@@ -196,7 +196,7 @@ def run_loop(
             continue
         # log_p lives in the workspace: the next block's assignment overwrites it, and nothing
         # reads a block's assignment after the next one is made.
-        log_p = model.assign(t, x0, x1, fast=fast, workspace=workspace)
+        log_p = model.assign(t, x0, x1, fast=fast, workspace=workspace, accumulate=accumulate)
         pairs, scores = _pairs(*mutual_matches(log_p, theta_m))
         entry["matches"] = int(len(pairs))
 
@@ -237,7 +237,7 @@ def run_loop(
         cur1 = torch.from_numpy(feats1.keypoints).to(device)[keep1]
         gate = opts.guided_threshold * max(*feats0.image_size, *feats1.image_size)
         pairs, scores = _pairs(*pose_guided_matches(log_p, cur0, cur1, guide.geometry.F, gate, theta_m,
-                                                    opts.guided_renormalize, fast, workspace))
+                                                    opts.guided_renormalize, fast, workspace, accumulate))
         trace.append({"stage": "pose_guided", "gated_by_block": guide_block, "matches": int(len(pairs)),
                       "time_s": time.perf_counter() - start})
 
