@@ -255,3 +255,16 @@ def test_options_are_validated() -> None:
     # A misspelt option is an ImpError that names it, not a TypeError from the dataclass.
     with pytest.raises(ImpError, match="unknown matcher option erly_stop"):
         Matcher(model=untrained(2), erly_stop=False)
+
+
+def test_both_images_extracted_side_by_side_give_the_same_features(image0, warped) -> None:
+    matcher = Matcher(model=untrained(), max_keypoints=512, threads=2)
+    assert matcher.extractor.images_in_parallel
+    pair = matcher.extract_pair(image0, warped)
+    assert cv2.getNumThreads() == 2  # OpenCV's thread count is given back
+    for got, want in zip(pair, (matcher.extract(image0), matcher.extract(warped))):
+        assert np.array_equal(got.keypoints, want.keypoints)
+        assert np.array_equal(got.descriptors, want.descriptors)
+    with pytest.raises(ImpError, match="not found"):  # an error in either thread reaches the caller
+        matcher.extract_pair(image0, "/nonexistent/image.jpg")
+    assert cv2.getNumThreads() == 2

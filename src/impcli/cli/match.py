@@ -88,10 +88,8 @@ def run_match(matcher: Any, image0: str, image1: str, K0: Any, K1: Any, focal: f
               status: Any) -> tuple["MatchResult", Any, Any]:
     """Extract, build K from --focal when asked (it needs the image sizes), and match."""
     start = time.perf_counter()
-    status.update("Extracting features of image 0")
-    feats0 = matcher.extract(image0)
-    status.update("Extracting features of image 1")
-    feats1 = matcher.extract(image1)
+    status.update("Extracting features of both images")
+    feats0, feats1 = matcher.extract_pair(image0, image1)
     extract_s = time.perf_counter() - start
     if focal is not None:
         K0, K1 = focal_intrinsics(focal, feats0.image_size), focal_intrinsics(focal, feats1.image_size)

@@ -18,6 +18,10 @@ class RootSIFT:
 
     name = "rootsift"
     descriptor_dim = 128
+    #: Two images may be extracted side by side, one OpenCV thread each (`Matcher.match`): SIFT
+    #: releases the GIL and parallelises poorly inside one image (the example pair at 1024 px:
+    #: 0.28 s side by side against 0.49 s one after the other with two threads each).
+    images_in_parallel = True
 
     def __init__(
         self,

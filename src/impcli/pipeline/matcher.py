@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Union
 
@@ -101,14 +102,29 @@ class Matcher:
     def match(self, image0: ImageInput, image1: ImageInput, K0: Any = None, K1: Any = None) -> MatchResult:
         """Match two images (paths or numpy arrays); K0 / K1 are optional 3x3 intrinsics."""
         t0 = time.perf_counter()
-        feats0 = self.extract(image0)
-        feats1 = self.extract(image1)
+        feats0, feats1 = self.extract_pair(image0, image1)
         t_extract = time.perf_counter() - t0
         result = self.match_features(feats0, feats1, K0, K1)
         result.timing["extract_s"] = t_extract
         result.timing["total_s"] = t_extract + result.timing["match_s"]
         result.paths = tuple(str(p) if isinstance(p, (str, os.PathLike)) else None for p in (image0, image1))
         return result
+
+    def extract_pair(self, image0: ImageInput, image1: ImageInput) -> tuple[Features, Features]:
+        """Both images' features: side by side, one OpenCV thread each, for an extractor that
+        says it gains from that (`images_in_parallel`) when this process has two threads or more."""
+        threads = torch.get_num_threads()
+        if not getattr(self.extractor, "images_in_parallel", False) or threads < 2:
+            return self.extract(image0), self.extract(image1)
+        import cv2
+
+        cv2.setNumThreads(1)
+        try:
+            with ThreadPoolExecutor(2) as pool:
+                first, second = pool.submit(self.extract, image0), pool.submit(self.extract, image1)
+                return first.result(), second.result()
+        finally:
+            cv2.setNumThreads(threads)
 
     def match_features(self, feats0: Features, feats1: Features, K0: Any = None, K1: Any = None) -> MatchResult:
         """Match precomputed features (as `imp batch` does with its feature cache)."""
