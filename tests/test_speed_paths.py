@@ -345,3 +345,29 @@ def test_a_bf16_block_asked_for_key_scores_never_forms_the_matrices() -> None:
         assert float((a - b).abs().max() / b.max()) < 2e-2
     assert float((y0.float() - ref0).abs().max() / ref0.abs().max()) < 3e-2
     assert not fused_key_scores_pay(x0)  # float32 forms the matrices (quicker there)
+
+
+def test_benchmark_times_several_precisions_against_the_float32_reference(herzjesu, random_weights) -> None:
+    from impcli.evaluation.benchmark import run_benchmark
+
+    report = run_benchmark(*herzjesu, keypoints=[96], modes=["imp"], runs=1, threads=1, weights=random_weights,
+                           extractors=[], kernels=["fast", "reference"], precision=["fp32", "bf16"])
+    # The reference kernels are timed in float32 only: they are the path the others replace.
+    assert [(r.kernels, r.precision) for r in report.rows] == [("fast", "fp32"), ("fast", "bf16"),
+                                                               ("reference", "fp32")]
+    assert report.precision == "fp32,bf16"
+    for name in ("fp32", "bf16"):
+        fast, reference = report.row("imp", 96, "fast", name), report.row("imp", 96, "reference", "fp32")
+        assert report.speedup("imp", 96, name) == pytest.approx(reference.median_s / fast.median_s)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+def test_bench_on_cuda_without_a_gpu_says_so(herzjesu, random_weights) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["bench", *map(str, herzjesu), "--keypoints", "64", "--modes", "imp", "--runs",
+                                      "1", "--weights", str(random_weights), "--extractors", "none", "--device", "cuda"])
+    assert result.exit_code == 1
+    assert "cuda" in result.output.lower() and "Traceback" not in result.output

@@ -32,12 +32,16 @@ from .common import stdout_console, user_errors
               help="Comma-separated: fast (scaling-form Sinkhorn, fused attention), reference (the float32 path "
                    "they replaced). Both: every mode is timed with each, runs interleaved, and the table gives the "
                    "speed-up.")
-@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default=None,
-              help="What the network blocks run in (default fp32; auto: bf16 only on a CPU with AMX or AVX-512 BF16).")
+@click.option("--precision", default=None,
+              help="What the network blocks run in: fp32 (default), bf16, auto (bf16 only on a CPU with AMX or "
+                   "AVX-512 BF16), or several comma-separated (e.g. fp32,bf16: each timed, runs interleaved; the "
+                   "speed-up is then against the fp32 reference kernels).")
+@click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True,
+              help="Where the matcher runs (auto: CUDA when available); the table names the GPU.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the numbers here.")
 @user_errors
 def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors, extract_resize, extract_keypoints,
-          kernels, precision, json_out):
+          kernels, precision, device, json_out):
     """Time the matcher alone on one image pair, then each feature type's extraction.
 
     \b
@@ -46,6 +50,8 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
       imp bench a.jpg b.jpg --keypoints 1024,2048 --runs 5
       imp bench --keypoints 2048 --modes imp --extractors rootsift,aliked
       imp bench --keypoints 2048 --modes imp,eimp --kernels fast,reference --threads 1
+      imp bench --keypoints 2048 --kernels fast,reference --precision fp32,bf16 --threads 2
+      imp bench --device cuda --keypoints 2048,4096,8192,16384 --upscale 3
     """
     from rich.console import Console
     from rich.table import Table
@@ -67,23 +73,32 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
     extractor_names = None if chosen == "all" else [] if chosen == "none" else \
         [name.strip() for name in chosen.split(",") if name.strip()]
     paths = [k.strip().lower() for k in kernels.split(",") if k.strip()]
+    precisions = [p.strip().lower() for p in (precision or "fp32").split(",") if p.strip()]
+    unknown = [p for p in precisions if p not in ("auto", "fp32", "bf16")]
+    if unknown or not precisions:
+        raise ImpError(f"unknown precision {','.join(unknown) or precision!r}; use fp32, bf16, auto or a "
+                       "comma-separated list of them")
     console = Console(stderr=True)
     report = run_benchmark(image0, image1, counts, [m.strip() for m in modes.split(",") if m.strip()], runs=runs,
                            threads=threads, weights=weights, upscale=upscale, progress=console.print,
                            extractors=extractor_names, extract_resize=extract_resize or None,
-                           extract_keypoints=extract_keypoints, kernels=paths, precision=precision)
+                           extract_keypoints=extract_keypoints, kernels=paths,
+                           precision=precisions if len(precisions) > 1 else precisions[0], device=device)
 
     both = len(set(paths)) > 1
+    several = len({row.precision for row in report.rows}) > 1
     table = Table(title=f"matcher time per pair, {report.threads} threads, {report.precision}, {report.machine}, "
                         f"load {report.load_before:.1f} at start")
-    columns = ["keypoints", "mode", *(["kernels"] if both else []), "median time", "CPU time", "x imp-all",
+    columns = ["keypoints", "mode", *(["kernels"] if both else []), *(["precision"] if several else []),
+               "median time", "CPU time", "x imp-all",
                *(["speed-up"] if both else []), "blocks run", "kept in last block", "matches", "peak RSS"]
     for col in columns:
         table.add_column(col, justify="right")
     for row in report.rows:
-        ratio = report.ratio(row.mode, row.keypoints, kernels=row.kernels)
-        speedup = report.speedup(row.mode, row.keypoints) if row.kernels == "fast" else None
-        table.add_row(str(row.keypoints), row.mode, *([row.kernels] if both else []), f"{row.median_s:.3f} s",
+        ratio = report.ratio(row.mode, row.keypoints, kernels=row.kernels, precision=row.precision)
+        speedup = report.speedup(row.mode, row.keypoints, row.precision) if row.kernels == "fast" else None
+        table.add_row(str(row.keypoints), row.mode, *([row.kernels] if both else []),
+                      *([row.precision] if several else []), f"{row.median_s:.3f} s",
                       f"{row.cpu_s:.3f} s", f"{ratio:.2f}" if ratio else "-",
                       *([f"{speedup:.2f}x" if speedup else "-"] if both else []),
                       f"{row.blocks:.1f}", f"{row.kept_last_block[0]} / {row.kept_last_block[1]}", str(row.matches),

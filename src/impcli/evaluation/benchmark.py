@@ -3,7 +3,8 @@ the time each feature type takes to extract.
 
 Everything runs in one process, on the same features: the pair's keypoints are extracted
 once (timed separately) at the largest count and the top-N by score are used for each N.
-Each configuration (mode, and kernels: the fast path or the reference it replaced) is warmed up,
+Each configuration (mode; kernels: the fast path or the reference it replaced; precision of the
+network blocks) is warmed up,
 then the timed runs go round all configurations of a keypoint count in turn (A, B, A, B, ...),
 so that a machine whose speed drifts (other jobs starting and stopping) slows every
 configuration alike and the ratios between them stay fair. Peak memory is the process's
@@ -81,6 +82,7 @@ class BenchRow:
     matches: int
     kernels: str = "fast"
     cpu_s: float = 0.0  # median process CPU time per run (all threads together)
+    precision: str = "fp32"  # what the network blocks ran in
 
 
 @dataclass
@@ -105,23 +107,28 @@ class BenchReport:
     extraction: list[ExtractionRow] = field(default_factory=list)
     #: feature type -> why its extraction was not timed (its weights were not found)
     extraction_skipped: dict[str, str] = field(default_factory=dict)
-    precision: str = "fp32"  # what the network blocks ran in
+    precision: str = "fp32"  # what the network blocks ran in (comma-separated when several were timed)
     load_before: float = 0.0  # 1-minute load average when the benchmark started
 
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def row(self, mode: str, keypoints: int, kernels: str = "fast") -> BenchRow | None:
-        return next((r for r in self.rows if (r.mode, r.keypoints, r.kernels) == (mode, keypoints, kernels)), None)
+    def row(self, mode: str, keypoints: int, kernels: str = "fast", precision: str | None = None) -> BenchRow | None:
+        """The row of a configuration; precision None: the first timed."""
+        return next((r for r in self.rows if (r.mode, r.keypoints, r.kernels) == (mode, keypoints, kernels)
+                     and precision in (None, r.precision)), None)
 
-    def ratio(self, mode: str, keypoints: int, reference: str = "imp-all", kernels: str = "fast") -> float | None:
-        """Time of `mode` over the time of `reference`, both with `kernels`."""
-        a, b = self.row(mode, keypoints, kernels), self.row(reference, keypoints, kernels)
+    def ratio(self, mode: str, keypoints: int, reference: str = "imp-all", kernels: str = "fast",
+              precision: str | None = None) -> float | None:
+        """Time of `mode` over the time of `reference`, both with `kernels` and `precision`."""
+        a, b = self.row(mode, keypoints, kernels, precision), self.row(reference, keypoints, kernels, precision)
         return a.median_s / b.median_s if a and b and b.median_s > 0 else None
 
-    def speedup(self, mode: str, keypoints: int) -> float | None:
-        """Reference kernels' time over the fast kernels' time, same mode and count."""
-        fast, reference = self.row(mode, keypoints, "fast"), self.row(mode, keypoints, "reference")
+    def speedup(self, mode: str, keypoints: int, precision: str = "fp32") -> float | None:
+        """The float32 reference kernels' time (the path the fast ones replaced) over the fast
+        kernels' time in `precision`, same mode and count."""
+        fast = self.row(mode, keypoints, "fast", precision)
+        reference = self.row(mode, keypoints, "reference", "fp32")
         return reference.median_s / fast.median_s if fast and reference and fast.median_s > 0 else None
 
 
@@ -142,6 +149,15 @@ def machine_description() -> str:
     except OSError:
         pass
     return f"{cpu}, {os.cpu_count()} logical CPUs"
+
+
+def device_description(device) -> str:
+    """The GPU's name for a CUDA device, else the CPU's (`machine_description`)."""
+    import torch
+
+    if getattr(device, "type", str(device)) == "cuda":
+        return torch.cuda.get_device_name(device)
+    return machine_description()
 
 
 def load_extractors(names: list[str] | None, max_keypoints: int = 2048) -> tuple[dict, dict[str, str]]:
@@ -202,17 +218,21 @@ def run_benchmark(
     extract_resize: int | None = 1024,
     extract_keypoints: int = 2048,
     kernels: list[str] | None = None,
-    precision: str | None = None,
+    precision: str | list[str] | None = None,
+    device: str = "cpu",
 ) -> BenchReport:
     """Time Matcher.match_features per mode, kernels and keypoint count (median of `runs` after a
     warm-up, the runs interleaved across configurations), then each feature type's extraction
     (`load_extractors`, `time_extraction`; [] times none).
 
-    kernels: any of KERNELS (default: the fast path only); precision: MatcherOptions.precision.
+    kernels: any of KERNELS (default: the fast path only); precision: MatcherOptions.precision,
+    or a list of them, each timed (the reference kernels in float32 only: they are the path
+    being replaced). device: MatcherOptions.device (cpu, cuda or auto).
     """
     import cv2
     import torch
 
+    from ..devices import precision_name
     from ..io.images import load_image
     from ..pipeline.matcher import Matcher
 
@@ -232,9 +252,16 @@ def run_benchmark(
 
     # Built first, so that a type named but not available fails before the long matcher runs.
     extracting, skipped = load_extractors(extractors, extract_keypoints) if extractors != [] else ({}, {})
-    matchers = {(m, k): Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads,
-                                kernels=k, precision=precision, **MODES[m])
-                for m in modes for k in kernels}
+    precisions = list(dict.fromkeys(precision if isinstance(precision, (list, tuple)) else [precision]))
+    matchers = {}
+    for m in modes:
+        for k in kernels:
+            for p in precisions:
+                matcher = Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads,
+                                  kernels=k, precision=p, device=device, **MODES[m])
+                key = (m, k, precision_name(matcher.precision))
+                if key not in matchers and not (k == "reference" and key[2] != "fp32" and len(precisions) > 1):
+                    matchers[key] = matcher
     first = next(iter(matchers.values()))
 
     def load(image):
@@ -247,11 +274,9 @@ def run_benchmark(
 
     start = time.perf_counter()
     f0, f1 = first.extractor.extract(load(image0)), first.extractor.extract(load(image1))
-    from ..devices import precision_name
-
     report = BenchReport(threads=threads, extract_s=(time.perf_counter() - start) / 2,
-                         image_size=f0.image_size, machine=machine_description(),
-                         precision=precision_name(first.precision), load_before=load_before)
+                         image_size=f0.image_size, machine=device_description(first.device),
+                         precision=",".join(dict.fromkeys(key[2] for key in matchers)), load_before=load_before)
     for n in keypoints:
         a, b = top_n(f0, n), top_n(f1, n)
         if min(len(a), len(b)) < n:
@@ -274,16 +299,16 @@ def run_benchmark(
                 peaks[key] = max(peaks[key], memory.peak)
                 times[key].append(result.timing["match_s"])
                 blocks[key].append(len([it for it in result.iterations if "block" in it]))
-        for (mode, kernel), matcher in matchers.items():
-            key = (mode, kernel)
+        for key, matcher in matchers.items():
+            mode, kernel, name = key
             result = results[key]
             last = [it for it in result.iterations if "block" in it][-1]
             row = BenchRow(mode, n, statistics.median(times[key]), times[key], float(np.mean(blocks[key])),
                            peaks[key] / 2**30, (last["keypoints0"], last["keypoints1"]), result.num_matches,
-                           kernels=kernel, cpu_s=statistics.median(cpu[key]))
+                           kernels=kernel, cpu_s=statistics.median(cpu[key]), precision=name)
             report.rows.append(row)
             if progress:
-                progress(f"{mode:8s} {kernel:9s} {n:5d} kpts: {row.median_s:.3f} s, {row.blocks:.1f} blocks, "
+                progress(f"{mode:8s} {kernel:9s} {name} {n:5d} kpts: {row.median_s:.3f} s, {row.blocks:.1f} blocks, "
                          f"{row.peak_rss_gb:.2f} GB")
     report.extraction = time_extraction(image0, image1, extracting, resize=extract_resize, runs=runs)
     report.extraction_skipped = skipped
