@@ -131,3 +131,22 @@ def test_the_output_lock_is_reentrant_in_one_process_and_names_its_holder(tmp_pa
         extract(scene, ["herzjesu_0.jpg"], out, matcher)  # takes the same lock again
     with output_lock(out):  # released: it can be taken again
         pass
+
+
+def test_extraction_threads_store_the_same_features_in_order(tmp_path, scene, random_weights):
+    # Two threads (RootSIFT side by side, one OpenCV thread each) against one: the same
+    # features, every image, and a missing image recorded as such, whatever the thread count.
+    import cv2
+
+    names = ["herzjesu_0.jpg", "nope.jpg", "herzjesu_1.jpg", "sub/c.jpg", "herzjesu_0.jpg"]
+    stores = {}
+    for threads in (1, 2):
+        matcher = Matcher(weights=str(random_weights), max_keypoints=256, resize=320, threads=threads)
+        counts = BatchCounts()
+        stores[threads] = FeatureStore.open(extract(scene, names, tmp_path / str(threads), matcher, counts=counts))
+        assert counts.images == 4 and counts.images_failed == 1 and "not found" in counts.bad_images["nope.jpg"]
+        assert cv2.getNumThreads() == threads  # OpenCV's thread count is given back
+    assert sorted(stores[1].names()) == sorted(stores[2].names()) == NAMES
+    for name in NAMES:
+        one, two = stores[1].read(name), stores[2].read(name)
+        assert np.array_equal(one.keypoints, two.keypoints) and np.array_equal(one.descriptors, two.descriptors)

@@ -15,10 +15,13 @@ it with rich); the library itself prints nothing.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union
+from typing import TYPE_CHECKING, Any, Iterator, Mapping, Protocol, Sequence, Union
 
 from ..errors import ImpError
 from ..io.pairs import PairEntry
@@ -153,15 +156,62 @@ def extract_all(matcher: "Matcher", store: FeatureStore, images: Path, names: Se
     todo = [name for name in names if name not in store]
     counts.images, counts.images_cached = len(names), len(names) - len(todo)
     progress.start("features", len(todo))
-    for name in todo:
-        progress.update(name)
-        try:
-            store.write(name, matcher.extract(image_path(images, name)))
-        except Exception as exc:  # noqa: BLE001 - one bad image must not stop the batch
-            counts.bad_images[name] = failure_reason(exc)
-            counts.images_failed += 1
-        progress.advance()
+    with _extraction_threads(matcher) as pool:
+        # The next images are extracted while this one is written (two side by side for an
+        # extractor that gains from it); results are stored in order, one at a time, and at
+        # most LOOKAHEAD images' features wait in memory.
+        pending: deque = deque()
+        queue = iter(todo)
+        for name in itertools.islice(queue, LOOKAHEAD):
+            pending.append((name, pool.submit(_extract_or_error, matcher, images, name)))
+        while pending:
+            name, future = pending.popleft()
+            for upcoming in itertools.islice(queue, 1):
+                pending.append((upcoming, pool.submit(_extract_or_error, matcher, images, upcoming)))
+            progress.update(name)
+            features, exc = future.result()
+            try:
+                if exc is not None:
+                    raise exc
+                store.write(name, features)
+            except Exception as exc:  # noqa: BLE001 - one bad image must not stop the batch
+                counts.bad_images[name] = failure_reason(exc)
+                counts.images_failed += 1
+            progress.advance()
     progress.update("")
+
+
+#: Images extracted ahead of the one being written (`extract_all`).
+LOOKAHEAD = 4
+
+
+def _extract_or_error(matcher: "Matcher", images: Path, name: str) -> tuple[Any, Exception | None]:
+    """The features of one image, or the error that stopped them (raised where they are written)."""
+    try:
+        return matcher.extract(image_path(images, name)), None
+    except Exception as exc:  # noqa: BLE001 - handed to the writing loop, which records it
+        return None, exc
+
+
+@contextlib.contextmanager
+def _extraction_threads(matcher: "Matcher") -> Iterator[ThreadPoolExecutor]:
+    """Two extraction threads, one OpenCV thread each, for an extractor that gains from it
+    (`images_in_parallel`, as `Matcher.extract_pair`) when the process has two threads or more;
+    otherwise one thread, so that the next image is still read while this one is written."""
+    import cv2
+    import torch
+
+    threads = torch.get_num_threads()
+    parallel = getattr(matcher.extractor, "images_in_parallel", False) and threads >= 2
+    if parallel:
+        cv2.setNumThreads(1)
+    pool = ThreadPoolExecutor(2 if parallel else 1)
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        if parallel:
+            cv2.setNumThreads(threads)
 
 
 def match_all(matcher: "Matcher", features: FeatureStore, matches: MatchStore, images: Path,
