@@ -230,6 +230,18 @@ def test_default_threads(monkeypatch) -> None:
     assert 1 <= devices.usable_cpus() and devices.busy_cpus() >= 0
 
 
+def test_busy_cpus_trust_the_load_average_only_while_the_load_is_there() -> None:
+    # A job still running beside us: load 1.9, two tasks running (it and this process).
+    assert devices.busy_cpus("1.90 1.50 0.80 2/311 4242\n") == 1
+    # A job that just ended: the average still says 2, but only this process runs.
+    assert devices.busy_cpus("2.10 1.80 0.90 1/305 4243\n") == 0
+    # Four busy threads elsewhere on a quiet-looking average (it has not caught up yet): the
+    # average decides, as before, so a newly started job is not overcounted.
+    assert devices.busy_cpus("0.40 0.10 0.00 5/320 4244\n") == 0
+    assert devices.busy_cpus("3.20 2.00 1.00 5/320 4245\n") == 3
+    assert devices.busy_cpus("not a loadavg") >= 0  # unreadable: the plain load average, or 0
+
+
 def test_the_measured_default_is_kept_for_the_process(monkeypatch) -> None:
     for name in devices.THREAD_VARIABLES:
         monkeypatch.delenv(name, raising=False)

@@ -37,11 +37,24 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def busy_cpus() -> int:
-    """CPUs other processes keep busy: the 1-minute load average, rounded (0 where unknown).
+def busy_cpus(loadavg: str | None = None) -> int:
+    """CPUs other processes keep busy: the 1-minute load average, rounded, but never more than
+    the tasks running right now besides this one (0 where unknown).
 
-    Read before this process starts its own work, it is the others' load.
+    The load average lags by about a minute: right after a long job ends it still reads ~2 on a
+    2-core machine, and the next command would run on one thread with both cores idle (seen
+    here in a sequence of benchmarks). The running count of /proc/loadavg (its fourth field,
+    "running/total", this process included) says whether that load is still there.
+    loadavg: the text of /proc/loadavg (read from the file when None).
     """
+    try:
+        text = loadavg if loadavg is not None else Path("/proc/loadavg").read_text()
+        fields = text.split()
+        average = int(float(fields[0]) + 0.5)
+        running = int(fields[3].split("/")[0])
+        return max(0, min(average, running - 1))
+    except (OSError, ValueError, IndexError):
+        pass
     try:
         return int(os.getloadavg()[0] + 0.5)
     except (AttributeError, OSError):
@@ -122,8 +135,8 @@ def resolve_precision(name: str | None, device: torch.device) -> torch.dtype:
     only on a CPU that computes it natively, else fp32. CUDA stays fp32 under auto: the bf16
     path is untested on a GPU.
 
-    auto is not the default: the development sets have not been evaluated in bf16 yet (README,
-    Speed), and a path is the default only once they are within 0.5 AUC@10 of float32.
+    auto is not the default: a path is the default only if every development set stays within
+    0.5 AUC@10 of float32, and bf16 moved three of them by 2-3 points (README, Speed).
     """
     if name == "auto":
         return torch.bfloat16 if device.type == "cpu" and cpu_has_fast_bf16() else torch.float32

@@ -87,7 +87,7 @@ class MatcherOptions:
     precision: str | None = option(
         None, "Network blocks in fp32 (default) or bf16 (autocast; scores, Sinkhorn and poses stay fp32); auto: "
               "bf16 only on a CPU with AMX or AVX-512 BF16, else fp32, and fp32 on CUDA (bf16 untested on a GPU). "
-              "bf16 is not yet checked on the development sets (README, Speed).",
+              "bf16 is up to 1.9x faster on such CPUs but moved three development sets by 2-3 AUC@10 (README, Speed).",
         choices=PRECISIONS)
     kernels: str | None = option(
         None, "fast (default): scaling-form Sinkhorn, fused attention where no probability is read, reused "
