@@ -133,15 +133,21 @@ def test_in_place_softmax_is_softmax() -> None:
     assert torch.allclose(_softmax_in_place(x.clone()), x.softmax(-1), atol=1e-7)
 
 
-@torch.no_grad()
-def test_fused_and_buffered_attention_give_the_reference_block() -> None:
+def one_block_inputs(seed: int, n: int, m: int) -> tuple[IMP, torch.Tensor, torch.Tensor]:
+    """A one-block network with random (non-zero) residuals, and the encoded inputs of n and m points."""
     model = IMP(IMPConfig(num_blocks=1)).eval()
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
-    data = random_inputs(90, 70)
+    data = random_inputs(n, m)
     x0 = model.encode(data["keypoints0"], data["scores0"], data["descriptors0"], data["size0"])
     x1 = model.encode(data["keypoints1"], data["scores1"], data["descriptors1"], data["size1"])
+    return model, x0, x1
+
+
+@torch.no_grad()
+def test_fused_and_buffered_attention_give_the_reference_block() -> None:
+    model, x0, x1 = one_block_inputs(0, 90, 70)
     ref0, ref1, ref_att = model.block(0, x0, x1, fast=False)
     fused0, fused1, fused_att = model.block(0, x0, x1, None)  # probabilities never formed
     assert fused_att.self0 is None and fused_att.cross1 is None
@@ -341,13 +347,7 @@ def test_fused_key_scores_equal_the_reduced_probabilities(dtype: torch.dtype, n:
 
 @torch.no_grad()
 def test_a_bf16_block_asked_for_key_scores_never_forms_the_matrices() -> None:
-    model = IMP(IMPConfig(num_blocks=1)).eval()
-    torch.manual_seed(1)
-    for p in model.parameters():
-        torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
-    data = random_inputs(150, 97)
-    x0 = model.encode(data["keypoints0"], data["scores0"], data["descriptors0"], data["size0"])
-    x1 = model.encode(data["keypoints1"], data["scores1"], data["descriptors1"], data["size1"])
+    model, x0, x1 = one_block_inputs(1, 150, 97)
     ref0, ref1, ref = model.block(0, x0, x1, received_attention)  # float32, matrices formed
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert fused_key_scores_pay(x0.bfloat16())
