@@ -323,3 +323,23 @@ def test_the_commands_camera_defaults_are_the_libraries():
     default = CameraRange()
     assert (data.BASELINE, data.MAX_ROTATION_DEG, data.GAZE_OFFSET) == (default.baseline, default.max_rotation_deg,
                                                                        default.gaze_offset)
+
+
+def test_a_cache_worker_process_runs_one_torch_and_one_opencv_thread(monkeypatch) -> None:
+    # The parallelism of `imp data synthetic --workers N` is across processes; a learned
+    # extractor with torch's own threads in every worker oversubscribes the cores.
+    import cv2
+    import torch
+
+    from impcli.datasets import cache
+
+    seen = {}
+    monkeypatch.setattr(cache, "build_shard", lambda *args: seen.update(torch=torch.get_num_threads(),
+                                                                       cv2=cv2.getNumThreads()) or {})
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        cache._build_shard_task(())
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
+    assert seen == {"torch": 1, "cv2": 1}

@@ -172,8 +172,13 @@ def _seeds_in(path: str) -> int:
 
 
 def _build_shard_task(args: tuple) -> dict:
-    # One OpenCV thread per worker process: the parallelism is across processes.
+    # One OpenCV and one torch thread per worker process: the parallelism is across processes.
+    # (A learned extractor's torch threads, two per worker on a 2-core machine, made a 400-pair
+    # ALIKED cache crawl at over four times the time one worker took for 100 pairs.)
+    import torch
+
     cv2.setNumThreads(1)
+    torch.set_num_threads(1)
     return build_shard(*args)
 
 
