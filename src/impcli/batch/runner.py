@@ -15,13 +15,12 @@ it with rich); the library itself prints nothing.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import os
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping, Protocol, Sequence, Union
+from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union
 
 from ..errors import ImpError
 from ..io.pairs import PairEntry
@@ -156,18 +155,20 @@ def extract_all(matcher: "Matcher", store: FeatureStore, images: Path, names: Se
     todo = [name for name in names if name not in store]
     counts.images, counts.images_cached = len(names), len(names) - len(todo)
     progress.start("features", len(todo))
-    with _extraction_threads(matcher) as pool:
+    with matcher.extraction_pool() as pool:
         # The next images are extracted while this one is written (two side by side for an
         # extractor that gains from it); results are stored in order, one at a time, and at
         # most LOOKAHEAD images' features wait in memory.
-        pending: deque = deque()
-        queue = iter(todo)
-        for name in itertools.islice(queue, LOOKAHEAD):
-            pending.append((name, pool.submit(_extract_or_error, matcher, images, name)))
+        def submit(name: str) -> tuple[str, Future]:
+            return name, pool.submit(_extract_or_error, matcher, images, name)
+
+        pending = deque(submit(name) for name in todo[:LOOKAHEAD])
+        upcoming = iter(todo[LOOKAHEAD:])
         while pending:
             name, future = pending.popleft()
-            for upcoming in itertools.islice(queue, 1):
-                pending.append((upcoming, pool.submit(_extract_or_error, matcher, images, upcoming)))
+            following = next(upcoming, None)
+            if following is not None:
+                pending.append(submit(following))
             progress.update(name)
             features, exc = future.result()
             try:
@@ -191,27 +192,6 @@ def _extract_or_error(matcher: "Matcher", images: Path, name: str) -> tuple[Any,
         return matcher.extract(image_path(images, name)), None
     except Exception as exc:  # noqa: BLE001 - handed to the writing loop, which records it
         return None, exc
-
-
-@contextlib.contextmanager
-def _extraction_threads(matcher: "Matcher") -> Iterator[ThreadPoolExecutor]:
-    """Two extraction threads, one OpenCV thread each, for an extractor that gains from it
-    (`images_in_parallel`, as `Matcher.extract_pair`) when the process has two threads or more;
-    otherwise one thread, so that the next image is still read while this one is written."""
-    import cv2
-    import torch
-
-    threads = torch.get_num_threads()
-    parallel = getattr(matcher.extractor, "images_in_parallel", False) and threads >= 2
-    if parallel:
-        cv2.setNumThreads(1)
-    pool = ThreadPoolExecutor(2 if parallel else 1)
-    try:
-        yield pool
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-        if parallel:
-            cv2.setNumThreads(threads)
 
 
 def match_all(matcher: "Matcher", features: FeatureStore, matches: MatchStore, images: Path,

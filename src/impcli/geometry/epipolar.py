@@ -236,7 +236,7 @@ def _sampson_band(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, threshold
     band = torch.matmul(Fx0, x1h.T).square_()  # residual^2
     band.sub_(b[None, :])
     # residual^2 / max(a + b, floor) <= t, with a and b already multiplied by t
-    return band <= torch.maximum(a[:, None], floor - b[None, :]) if floor > 0 else band <= a[:, None]
+    return band <= torch.maximum(a[:, None], floor - b[None, :])
 
 
 def symmetric_epipolar_distance(

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Iterator, Union
 
 import numpy as np
 import torch
@@ -110,21 +111,30 @@ class Matcher:
         result.paths = tuple(str(p) if isinstance(p, (str, os.PathLike)) else None for p in (image0, image1))
         return result
 
-    def extract_pair(self, image0: ImageInput, image1: ImageInput) -> tuple[Features, Features]:
-        """Both images' features: side by side, one OpenCV thread each, for an extractor that
-        says it gains from that (`images_in_parallel`) when this process has two threads or more."""
+    @contextlib.contextmanager
+    def extraction_pool(self) -> Iterator[ThreadPoolExecutor]:
+        """Threads to extract images in: two, with one OpenCV thread each, for an extractor that
+        says it gains from that (`images_in_parallel`) when this process has two threads or more;
+        otherwise one. OpenCV's thread count is given back after."""
         threads = torch.get_num_threads()
-        if not getattr(self.extractor, "images_in_parallel", False) or threads < 2:
-            return self.extract(image0), self.extract(image1)
-        import cv2
+        parallel = getattr(self.extractor, "images_in_parallel", False) and threads >= 2
+        if parallel:
+            import cv2
 
-        cv2.setNumThreads(1)
+            cv2.setNumThreads(1)
+        pool = ThreadPoolExecutor(2 if parallel else 1)
         try:
-            with ThreadPoolExecutor(2) as pool:
-                first, second = pool.submit(self.extract, image0), pool.submit(self.extract, image1)
-                return first.result(), second.result()
+            yield pool
         finally:
-            cv2.setNumThreads(threads)
+            pool.shutdown(wait=True, cancel_futures=True)
+            if parallel:
+                cv2.setNumThreads(threads)
+
+    def extract_pair(self, image0: ImageInput, image1: ImageInput) -> tuple[Features, Features]:
+        """Both images' features, side by side where the extractor gains from it (`extraction_pool`)."""
+        with self.extraction_pool() as pool:
+            first, second = pool.submit(self.extract, image0), pool.submit(self.extract, image1)
+            return first.result(), second.result()
 
     def match_features(self, feats0: Features, feats1: Features, K0: Any = None, K1: Any = None) -> MatchResult:
         """Match precomputed features (as `imp batch` does with its feature cache)."""
