@@ -21,6 +21,13 @@
 # INIT=weights/imp_rootsift.pt (lr 1e-4, 50 warm-up steps, decay over the last half) is there
 # to try, not the default.
 #
+# Real photographs: REAL="CACHE_A CACHE_B ..." adds caches made by `imp data sfm` (real photo
+# folders labelled through Structure-from-Motion; carry them with the checkout) to the training
+# draws, each given REAL_REPEAT times (default 2: real pairs are few beside the synthetic ones,
+# and the trainer draws from all pairs alike). FEATURES (rootsift) is the feature type of every
+# cache and of the network: `aliked` needs the ALIKED weights on the machine
+# (IMPCLI_ALIKED_WEIGHTS, or the checkout's weights/ folder), and the real caches of that type.
+#
 # Knobs (environment): MINUTES of training (default 5), BATCH (16), KEYPOINTS (1024), LR,
 # NUM_TRAIN / NUM_WIDE / NUM_VAL pairs to build (6000 / 3000 / 100; seeds 10, 11 and 12
 # million on, never used by the shipped data or any held-out set), WORKERS (all cores),
@@ -47,6 +54,9 @@ else
 fi
 PROBE_STEPS=${PROBE_STEPS:-20}
 CACHE=${CACHE:-/tmp/impcli-gpu-cache}
+FEATURES=${FEATURES:-rootsift}
+REAL=${REAL:-}
+REAL_REPEAT=${REAL_REPEAT:-2}
 
 export PYTHONPATH=src${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 OMP_WAIT_POLICY=PASSIVE
 PY=${PYTHON:-python3}
@@ -57,26 +67,33 @@ else
   textures=(--textures "$TEXTURES")
 fi
 [ "$INIT" = scratch ] || [ -f "$INIT" ] || { echo "error: starting weights not found: $INIT" >&2; exit 2; }
+real=()
+for cache in $REAL; do
+  [ -f "$cache/cache.json" ] || { echo "error: not a training cache (no cache.json): $cache" >&2; exit 2; }
+  for _ in $(seq "$REAL_REPEAT"); do real+=(--data "$cache"); done
+done
 mkdir -p "$OUT_DIR" "$CACHE"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT_DIR/round.log"; }
-log "device $($PY -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")'), $WORKERS workers; init $INIT, lr $LR, batch $BATCH, $KEYPOINTS keypoints"
+log "device $($PY -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")'), $WORKERS workers; init $INIT, lr $LR, batch $BATCH, $KEYPOINTS keypoints, $FEATURES features"
+[ -z "$REAL" ] || log "real caches ($REAL_REPEAT x each): $REAL"
 
 # Data: small shards, so that training can start on the first ones; the trainer re-lists its
 # caches every 200 steps and picks up the rest as they land. Half the cores build each set.
 half=$(( WORKERS > 1 ? WORKERS / 2 : 1 ))
 $PY -m impcli data synthetic "$CACHE/val" --start 12000000 --num "$NUM_VAL" --workers "$WORKERS" "${textures[@]}" \
-    --shard-size 10 2>>"$OUT_DIR/data.log"
+    --features "$FEATURES" --shard-size 10 2>>"$OUT_DIR/data.log"
 setsid $PY -m impcli data synthetic "$CACHE/train" --start 10000000 --num "$NUM_TRAIN" --workers "$half" \
-    "${textures[@]}" --shard-size 50 2>>"$OUT_DIR/data.log" &
+    "${textures[@]}" --features "$FEATURES" --shard-size 50 2>>"$OUT_DIR/data.log" &
 builders=$!
 setsid $PY -m impcli data synthetic "$CACHE/wide" --start 11000000 --num "$NUM_WIDE" --workers "$half" \
-    "${textures[@]}" --shard-size 50 --baseline 0.3 1.1 --max-rotation 60 2>>"$OUT_DIR/data.log" &
+    "${textures[@]}" --features "$FEATURES" --shard-size 50 --baseline 0.3 1.1 --max-rotation 60 2>>"$OUT_DIR/data.log" &
 builders="$builders $!"
 until ls "$CACHE"/train/*.npz >/dev/null 2>&1 && ls "$CACHE"/wide/*.npz >/dev/null 2>&1; do sleep 2; done
 log "first shards built; validation set of $NUM_VAL pairs"
 
 train() {  # out_dir steps
-  $PY -m impcli train --data "$CACHE/train" --data "$CACHE/wide" --val "$CACHE/val" --out "$1" "${schedule[@]}" \
+  $PY -m impcli train --data "$CACHE/train" --data "$CACHE/wide" "${real[@]}" --val "$CACHE/val" --out "$1" \
+      --features "$FEATURES" "${schedule[@]}" \
       --steps "$2" --batch-size "$BATCH" --keypoints "$KEYPOINTS" --group-by-size --crop 0.5 --lr "$LR" \
       --device "$DEVICE" --seed "$SEED" --val-every "$2"
 }
