@@ -30,6 +30,7 @@ from impcli.features.aliked import (
     packaged_weights,
     refine_keypoints,
 )
+from impcli.features.base import wants_colour
 from impcli.features.deformable import bilinear_gather, deform_conv2d
 from impcli.io.images import LoadedImage, load_image
 
@@ -257,6 +258,27 @@ def test_extract_gives_well_formed_features_in_original_pixels(random_aliked: Pa
     np.testing.assert_allclose(same.keypoints, working, atol=1e-3)
 
 
+def test_colour_input_enters_the_network_in_colour_only_when_on(random_aliked: Path, herzjesu) -> None:
+    torch.set_num_threads(1)
+    image = load_image(herzjesu[0], resize=256, colour=True)
+    assert image.rgb is not None
+    grey = ALIKED.from_weights(random_aliked, max_keypoints=200, colour=False).extract(image)
+    colour = ALIKED.from_weights(random_aliked, max_keypoints=200, colour=True).extract(image)
+    assert wants_colour(ALIKED.from_weights(random_aliked, colour=True))
+    assert not wants_colour(ALIKED.from_weights(random_aliked, colour=False))
+    # colour=False reads the grey image even when colour is there.
+    plain = ALIKED.from_weights(random_aliked, max_keypoints=200, colour=False).extract(
+        LoadedImage(image.gray, image.scale, image.original_size))
+    np.testing.assert_array_equal(grey.keypoints, plain.keypoints)
+    # A real colour photo gives other responses in colour than in grey...
+    assert not (len(colour) == len(grey) and np.allclose(colour.keypoints, grey.keypoints))
+    # ...and a colour image whose channels are equal is the grey image.
+    equal = LoadedImage(image.gray, image.scale, image.original_size, rgb=np.repeat(image.gray[..., None], 3, axis=2))
+    same = ALIKED.from_weights(random_aliked, max_keypoints=200, colour=True).extract(equal)
+    np.testing.assert_allclose(same.keypoints, grey.keypoints, atol=1e-4)
+    np.testing.assert_allclose(same.descriptors, grey.descriptors, atol=1e-5)
+
+
 def test_top_k_mode_and_tiny_images(random_aliked: Path, herzjesu) -> None:
     torch.set_num_threads(1)
     image = load_image(herzjesu[0], resize=256)
@@ -409,3 +431,59 @@ def test_synthetic_cache_of_aliked_features_validates_aliked_weights_only(random
     bad = runner.invoke(cli, ["validate", str(rootsift), "--val", str(cache), "--quiet"])
     assert bad.exit_code == 1
     assert "holds aliked features, not rootsift" in bad.output and "Traceback" not in bad.output
+
+
+def test_colour_caches_are_recorded_and_never_mixed_with_grey(random_aliked, tmp_path, texture_dir) -> None:
+    """`--colour` reaches ALIKED in a synthetic cache and is recorded; a grey build into the same
+    folder is refused, and RootSIFT (grey only) records nothing."""
+    import json
+
+    from impcli.datasets.cache import build_cache, load_cache
+
+    torch.set_num_threads(1)
+    opts = dict(max_keypoints=128, texture_dir=texture_dir, size=(192, 144), progress=False,
+                extractor="aliked", extractor_weights=random_aliked)
+    build_cache(tmp_path / "grey", 3, 1, **opts)
+    build_cache(tmp_path / "colour", 3, 1, colour=True, **opts)
+    assert "colour" not in json.loads((tmp_path / "grey" / "cache.json").read_text())
+    assert json.loads((tmp_path / "colour" / "cache.json").read_text())["colour"] is True
+    grey, colour = load_cache(tmp_path / "grey")[0], load_cache(tmp_path / "colour")[0]
+    assert not (grey["keypoints0"].shape == colour["keypoints0"].shape
+                and np.allclose(grey["descriptors0"], colour["descriptors0"])), "the rendered colour reached ALIKED"
+    with pytest.raises(ValueError, match="holds a cache built with"):
+        build_cache(tmp_path / "colour", 4, 1, **opts)
+    build_cache(tmp_path / "sift", 3, 1, max_keypoints=128, texture_dir=texture_dir, size=(192, 144),
+                progress=False, colour=True)
+    assert "colour" not in json.loads((tmp_path / "sift" / "cache.json").read_text())
+
+
+def test_batch_stores_record_colour_only_when_on(random_aliked: Path) -> None:
+    from impcli import Matcher
+    from impcli.batch.runner import feature_settings, match_settings
+    from impcli.models.imp import IMP, IMPConfig
+
+    def matcher(**options) -> Matcher:
+        model = IMP(IMPConfig(features=options.get("features", "rootsift"), num_blocks=1,
+                              descriptor_dim=64 if options.get("features") == "aliked" else 128))
+        return Matcher(model=model, **options)
+
+    grey = matcher(features="aliked", feature_weights=str(random_aliked))
+    colour = matcher(features="aliked", feature_weights=str(random_aliked), colour=True)
+    sift = matcher(colour=True)
+    assert grey.extractor.colour is False and colour.extractor.colour is True
+    # Off, or on for a grey-only extractor: the settings stores made before the option hold.
+    assert "colour" not in feature_settings(grey) and "colour" not in match_settings(grey)
+    assert "colour" not in feature_settings(sift) and "colour" not in match_settings(sift)
+    assert feature_settings(colour)["colour"] is True and match_settings(colour)["colour"] is True
+
+
+def test_eval_baselines_extract_in_colour_when_asked(random_aliked: Path, herzjesu) -> None:
+    from impcli.evaluation.methods import feature_extractor
+
+    torch.set_num_threads(1)
+    grey = feature_extractor([], "aliked", 200, 256, "cpu", random_aliked)(herzjesu[0])
+    colour = feature_extractor([], "aliked", 200, 256, "cpu", random_aliked, colour=True)(herzjesu[0])
+    reference = ALIKED.from_weights(random_aliked, max_keypoints=200, colour=True).extract(
+        load_image(herzjesu[0], resize=256, colour=True))
+    np.testing.assert_array_equal(colour.keypoints, reference.keypoints)
+    assert not (len(grey) == len(colour) and np.allclose(grey.keypoints, colour.keypoints))

@@ -261,6 +261,54 @@ def test_resized_content_lines_up_with_the_original() -> None:
     np.testing.assert_allclose(loaded.to_original(centroid), [[79.5, 119.5]], atol=0.05)
 
 
+
+# --- colour ----------------------------------------------------------------------------------
+
+
+def test_colour_is_kept_only_when_asked_and_matches_the_grey_image(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    rgb8 = rng.integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    path = tmp_path / "colour.png"
+    Image.fromarray(rgb8).save(path)
+    assert load_image(path, resize=200).rgb is None, "grey-only callers pay for no colour copy"
+    loaded = load_image(path, resize=200, colour=True)
+    assert loaded.rgb is not None and loaded.rgb.dtype == np.float32
+    assert loaded.rgb.shape == (*loaded.gray.shape, 3) == (150, 200, 3)
+    # The colour copy is the same resized image: its luma is the grey one (resized in another order).
+    luma = loaded.rgb @ np.array([0.299, 0.587, 0.114], np.float32)
+    np.testing.assert_allclose(luma, loaded.gray, atol=2.5 / 255)
+    # At the working size already: the pixels themselves.
+    full = load_image(path, resize=None, colour=True)
+    np.testing.assert_allclose(full.rgb, rgb8 / 255.0, atol=1e-6)
+
+
+def test_grey_sources_have_no_colour_and_alpha_is_dropped(tmp_path: Path) -> None:
+    grey = np.full((40, 50), 128, np.uint8)
+    Image.fromarray(grey).save(tmp_path / "grey.png")
+    assert load_image(tmp_path / "grey.png", colour=True).rgb is None
+    assert load_image(grey, colour=True).rgb is None
+    rgba = np.zeros((40, 50, 4), np.uint16)
+    rgba[..., 0], rgba[..., 3] = 65535, 0
+    loaded = load_image(rgba, colour=True)
+    np.testing.assert_allclose(loaded.rgb[..., 0], 1.0)
+    np.testing.assert_allclose(loaded.rgb[..., 1:], 0.0)
+    floats = np.zeros((40, 50, 3), np.float64)
+    floats[..., 2] = 10.0  # outside [0, 1]: stretched, as for grey
+    np.testing.assert_allclose(load_image(floats, colour=True).rgb[..., 2], 1.0)
+
+
+def test_colour_of_a_large_jpeg_decoded_at_reduced_size(tmp_path: Path) -> None:
+    rgb8 = np.zeros((1200, 1600, 3), np.uint8)
+    rgb8[:, :800, 0] = 255  # left half red, right half blue
+    rgb8[:, 800:, 2] = 255
+    path = tmp_path / "large.jpg"
+    Image.fromarray(rgb8).save(path, quality=95)
+    loaded = load_image(path, resize=200, colour=True)
+    assert loaded.rgb.shape == (150, 200, 3) and loaded.original_size == (1600, 1200)
+    assert loaded.rgb[:, :90, 0].mean() > 0.9 and loaded.rgb[:, :90, 2].mean() < 0.1
+    assert loaded.rgb[:, 110:, 2].mean() > 0.9 and loaded.rgb[:, 110:, 0].mean() < 0.1
+
+
 # --- bad input -------------------------------------------------------------------------------
 
 

@@ -268,3 +268,28 @@ def test_both_images_extracted_side_by_side_give_the_same_features(image0, warpe
     with pytest.raises(ImpError, match="not found"):  # an error in either thread reaches the caller
         matcher.extract_pair(image0, "/nonexistent/image.jpg")
     assert cv2.getNumThreads() == 2
+
+
+def test_the_matcher_loads_colour_for_an_extractor_that_reads_it(image0) -> None:
+    seen = []
+
+    class Recorder:
+        name, descriptor_dim = "rootsift", 128
+
+        def __init__(self, colour: bool) -> None:
+            self.colour = colour
+
+        def extract(self, image):
+            seen.append(image.rgb)
+            return features(np.random.default_rng(0).uniform(0, 300, (20, 2)))
+
+    grey = cv2.cvtColor(image0, cv2.COLOR_RGB2GRAY)
+    m = Matcher(model=untrained(2), resize=640)
+    m.extractor = Recorder(colour=False)
+    m.extract(image0)
+    m.extractor = Recorder(colour=True)
+    m.extract(image0)
+    m.extract(grey)
+    assert seen[0] is None, "RootSIFT and SuperPoint are given grey only"
+    assert seen[1] is not None and seen[1].shape == (*image0.shape[:2], 3)
+    assert seen[2] is None, "a grey image has no colour to give"

@@ -119,16 +119,29 @@ def failure_reason(exc: BaseException) -> str:
 # --- settings that must match to reuse earlier results ------------------------------------------
 
 
+def _reads_colour(matcher: "Matcher") -> bool:
+    from ..features.base import wants_colour
+
+    return wants_colour(getattr(matcher, "extractor", None))
+
+
 def feature_settings(matcher: "Matcher") -> dict[str, Any]:
-    """What makes features differ: the type, the budget, the working size, the weights."""
+    """What makes features differ: the type, the budget, the working size, the weights, and
+    colour input where the extractor reads it."""
     o = matcher.options
-    return {"features": o.features, "max_keypoints": o.max_keypoints, "resize": o.resize,
-            "feature_weights": o.feature_weights}
+    settings = {"features": o.features, "max_keypoints": o.max_keypoints, "resize": o.resize,
+                "feature_weights": o.feature_weights}
+    # Recorded only when on, so that stores made before the option existed still resume.
+    if _reads_colour(matcher):
+        settings["colour"] = True
+    return settings
 
 
 def match_settings(matcher: "Matcher") -> dict[str, Any]:
-    """The matcher's configuration, minus what does not change results (device, threads)."""
-    settings = {k: v for k, v in matcher.options.to_dict().items() if k not in ("device", "threads")}
+    """The matcher's configuration, minus what does not change results (device, threads; colour
+    where the extractor reads grey only), and `colour` only when on, as in `feature_settings`."""
+    skipped = ("device", "threads") if _reads_colour(matcher) else ("device", "threads", "colour")
+    settings = {k: v for k, v in matcher.options.to_dict().items() if k not in skipped}
     settings["model"] = matcher.model.config.to_dict()
     settings["weights"] = str(matcher.weights_path) if matcher.weights_path else None
     return settings

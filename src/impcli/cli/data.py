@@ -15,6 +15,8 @@ from .progress import progress_bar
 BASELINE = (0.05, 0.8)
 MAX_ROTATION_DEG = 45.0
 GAZE_OFFSET = 0.08
+COLOUR_HELP = ("ALIKED: extract from the colour images (default: grey, three equal channels); recorded in the "
+               "cache. RootSIFT and SuperPoint read grey only.")
 
 
 def texture_options(func):
@@ -81,12 +83,13 @@ def data() -> None:
                    "the common structure moves further across the image).")
 @click.option("--repeated", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
               help="Probability that a surface carries a repeated pattern (facade windows, tiles).")
+@click.option("--colour", is_flag=True, help=COLOUR_HELP)
 @click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
 def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, features: str,
               feature_weights: str | None, textures: str | None,
               procedural: bool, shard_size: int, width: int, height: int, baseline: tuple[float, float],
-              max_rotation: float, gaze_offset: float, repeated: float, quiet: bool) -> None:
+              max_rotation: float, gaze_offset: float, repeated: float, colour: bool, quiet: bool) -> None:
     """Render NUM synthetic pairs (seeds START on) into the cache folder OUT.
 
     A rerun resumes: shards that exist are kept. The same seeds and textures give the same
@@ -106,7 +109,7 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
             paths = build_cache(out, start, num, workers=workers, max_keypoints=max_keypoints, texture_dir=folder,
                                 shard_size=shard_size, progress=_log_lines(quiet), size=(width, height), cameras=cameras,
                                 repeated=repeated, on_progress=update, extractor=features,
-                                extractor_weights=feature_weights)
+                                extractor_weights=feature_weights, colour=colour)
         except ValueError as exc:  # a folder built with other settings
             raise ImpError(str(exc)) from None
     click.echo(f"{len(paths)} shards in {out}", err=True)
@@ -126,10 +129,11 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
 @click.option("--max-keypoints", type=click.IntRange(1, 32767), default=1024, show_default=True)
 @click.option("--resize", type=click.IntRange(min=0), default=640, show_default=True,
               help="Long side for extraction, in pixels; 0 keeps the full size.")
+@click.option("--colour", is_flag=True, help=COLOUR_HELP)
 @click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
 def scenes(source: str, out: str, root: str | None, min_overlap: float, max_overlap: float, features: str,
-           feature_weights: str | None, max_keypoints: int, resize: int, quiet: bool) -> None:
+           feature_weights: str | None, max_keypoints: int, resize: int, colour: bool, quiet: bool) -> None:
     """Build a training cache from real images with depth and poses: a scene folder, or a
     MegaDepth scene_info .npz (module impcli.datasets.scenes describes both layouts)."""
     from ..errors import ImpError
@@ -144,7 +148,8 @@ def scenes(source: str, out: str, root: str | None, min_overlap: float, max_over
         raise ImpError(f"no pairs in {path}")
     with progress_bar(f"building {Path(out).name}", quiet) as update:
         paths = build_scene_cache(out, pairs, features, max_keypoints, resize or None,
-                                  feature_weights=feature_weights, progress=_log_lines(quiet), on_progress=update)
+                                  feature_weights=feature_weights, progress=_log_lines(quiet), on_progress=update,
+                                  colour=colour)
     click.echo(f"{len(paths)} shards in {out}", err=True)
 
 
@@ -175,7 +180,7 @@ def _auto_pairs(count: int) -> str:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the per-folder report here.")
 @matcher_options(only=("features", "mode", "max_keypoints", "resize", "device", "threads", "weights",
-                       "feature_weights"))
+                       "feature_weights", "colour"))
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
 def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: str, max_pairs: int, min_shared: int,

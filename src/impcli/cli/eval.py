@@ -22,7 +22,7 @@ from .common import matcher_options
     help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test); options after "
     "colons, e.g. imp:early_stop=false or nnrt:ratio=0.9.",
 )
-@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights", "feature_weights"),
+@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights", "feature_weights", "colour"),
                  defaults={"device": "cpu"})
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write summaries and per-pair records here.")
@@ -44,6 +44,7 @@ def eval_command(
     device: str,
     weights: str | None,
     feature_weights: str | None,
+    colour: bool,
     json_path: Path | None,
     quiet: bool,
     sfm: bool,
@@ -68,7 +69,7 @@ def eval_command(
 
         default_methods = ctx.get_parameter_source("methods") == click.core.ParameterSource.DEFAULT
         matcher = dict(features=features, max_keypoints=max_keypoints, resize=resize or None, device=device,
-                       weights=weights, feature_weights=feature_weights)
+                       weights=weights, feature_weights=feature_weights, colour=colour)
         run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, sfm_intrinsics, json_path,
                 console, quiet)
         return
@@ -76,6 +77,8 @@ def eval_command(
                    device=device, weights=weights)
     if feature_weights:  # recorded in the report's matcher options only when given
         options["feature_weights"] = feature_weights
+    if colour:
+        options["colour"] = True
     try:
         report = _run(evaluate, list(set_dirs), options, console, quiet)
         if json_path is not None:

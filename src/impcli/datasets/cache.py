@@ -63,6 +63,7 @@ class CacheSpec:
     extractor_weights: str | None = None  # learned extractors (SuperPoint) only
     cameras: CameraRange = CameraRange()
     repeated: float = 0.0  # probability of a repeated-pattern surface (TextureBank.repeated)
+    colour: bool = False  # colour input for extractors that read it (ALIKED)
 
     def to_json(self) -> dict:
         d = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
@@ -76,6 +77,8 @@ class CacheSpec:
                 d["gaze_offset"] = self.cameras.gaze_offset
         if self.repeated > 0.0:
             d["repeated"] = self.repeated
+        if self.colour:
+            d["colour"] = True
         return d
 
 
@@ -90,14 +93,16 @@ def _shard_plan(start_seed: int, num_pairs: int, shard_size: int) -> list[tuple[
 
 def _pair_record(seed: int, bank: TextureBank, extractor, spec: CacheSpec) -> dict | None:
     """Render one pair, extract features, compute ground truth; None if the seed has no scene."""
+    from ..features.base import wants_colour
     from ..io.images import load_image
 
     try:
         pair = generate_pair(seed, bank, size=spec.size, cameras=spec.cameras)
     except RuntimeError:
         return None
-    f0 = extractor.extract(load_image(pair.image0, resize=None))
-    f1 = extractor.extract(load_image(pair.image1, resize=None))
+    colour = wants_colour(extractor)
+    f0 = extractor.extract(load_image(pair.image0, resize=None, colour=colour))
+    f1 = extractor.extract(load_image(pair.image1, resize=None, colour=colour))
     return record_from_views(seed, pair.scene_kind, f0, f1, pair.depth0, pair.depth1, pair.K0, pair.K1, pair.R, pair.t)
 
 
@@ -145,7 +150,8 @@ def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpe
         return {"path": str(path), "skipped": True, "pairs": 0}
     t0 = time.perf_counter()
     bank = TextureBank(spec.texture_dir, repeated=spec.repeated)
-    extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights)
+    extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights,
+                              colour=spec.colour)
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
     records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
@@ -199,12 +205,15 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
                 texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
                 size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
                 extractor_weights: str | Path | None = None, cameras: CameraRange = CameraRange(),
-                repeated: float = 0.0, on_progress: Callable[[int, int], None] | None = None) -> list[Path]:
+                repeated: float = 0.0, on_progress: Callable[[int, int], None] | None = None,
+                colour: bool = False) -> list[Path]:
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
 
     ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say);
     ``repeated`` the probability that a surface carries a repeated pattern (facades, tiles);
-    ``texture_dir`` a folder of photographs, or None for procedural textures only.
+    ``texture_dir`` a folder of photographs, or None for procedural textures only; ``colour``
+    gives extractors that read colour (ALIKED) the rendered colour images (recorded in
+    cache.json only when on, and only for such an extractor).
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
     and an interrupted build resumes where it stopped (existing shards are skipped).
@@ -214,11 +223,13 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     repeated = repeated_probability(repeated)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    from ..features import reads_colour
+
     # No folder: procedural textures only, recorded as null so no folder can match it.
     tex = str(Path(texture_dir).resolve()) if texture_dir is not None else None
     spec = CacheSpec(tex, int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
-                     cameras=cameras, repeated=repeated)
+                     cameras=cameras, repeated=repeated, colour=bool(colour) and reads_colour(extractor))
     check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]

@@ -173,11 +173,12 @@ def load_depth(path: Path, size: tuple[int, int]) -> np.ndarray:
 
 def pair_record(pair: ScenePair, index: int, extractor, resize: int | None) -> dict:
     """Features of both images and ground truth from depth, as a cache record."""
+    from ..features.base import wants_colour
     from ..io.images import load_image
 
     feats, depths = [], []
     for view in (pair.view0, pair.view1):
-        image = load_image(view.image, resize=resize)
+        image = load_image(view.image, resize=resize, colour=wants_colour(extractor))
         f = extractor.extract(image)  # keypoints come back in original pixels
         feats.append(f)
         depths.append(load_depth(view.depth, f.image_size))
@@ -189,7 +190,7 @@ def pair_record(pair: ScenePair, index: int, extractor, resize: int | None) -> d
 def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str = "rootsift",
                       max_keypoints: int = 1024, resize: int | None = 640, shard_size: int = 200,
                       feature_weights: PathLike | None = None, progress: bool = True,
-                      on_progress: Callable[[int, int], None] | None = None) -> list[Path]:
+                      on_progress: Callable[[int, int], None] | None = None, colour: bool = False) -> list[Path]:
     """Write training shards for real pairs; shards that exist are kept (the build resumes).
 
     ``on_progress(pairs done, pairs)`` is called after each shard (a progress bar).
@@ -197,17 +198,20 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
     A pair whose files cannot be read is skipped with a message, not fatal: large real
     datasets always hold a few broken files.
     """
-    from ..features import get_extractor
+    from ..features import get_extractor, reads_colour
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    colour = bool(colour) and reads_colour(features)
     spec = {"source": "scenes", "max_keypoints": int(max_keypoints), "resize": resize, "extractor": features,
             "version": CACHE_VERSION}
+    if colour:  # recorded only when on, so that caches made before the option still match
+        spec["colour"] = True
     try:
         check_spec(out, spec)
     except ValueError as exc:
         raise ImpError(str(exc)) from None
-    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights)
+    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights, colour=colour)
     paths, t0 = [], time.perf_counter()
     for first in range(0, len(pairs), shard_size):
         count = min(shard_size, len(pairs) - first)

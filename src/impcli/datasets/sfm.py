@@ -331,6 +331,8 @@ def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, mat
             "max_keypoints": settings.get("max_keypoints"), "resize": settings.get("resize"),
             "pairs": pairs, "max_pairs": max_pairs, "min_shared": min_shared, "seed": seed,
             "match_px": match_px, "unmatched_px": unmatched_px}
+    if settings.get("colour"):
+        spec["colour"] = True
     write_sfm_cache(cache, records, spec)
     return SfmSceneReport(
         scene=photos.name, images=run.mapping.images, registered=run.mapping.registered, points=run.mapping.points,

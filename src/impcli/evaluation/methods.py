@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import ImpError
 from ..devices import resolve_device
 from ..features import get_extractor
-from ..features.base import Features
+from ..features.base import Features, wants_colour
 from ..io.images import load_image
 from ..models.imp import IMP
 from ..models.nearest_neighbor import mutual_nn, nn_ratio
@@ -210,7 +210,7 @@ def build_methods(
 
 def feature_extractor(
     methods: Sequence[Method], features: str, max_keypoints: int, resize: int | None, device: str,
-    feature_weights: PathLike | None = None,
+    feature_weights: PathLike | None = None, colour: bool = False,
 ) -> Callable[[Path], Features]:
     """The extraction every method shares: a Matcher's own when there is one.
 
@@ -221,5 +221,5 @@ def feature_extractor(
         if isinstance(method, LearnedMethod):
             return method.matcher.extract
     extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(resolve_device(device)),
-                              weights=feature_weights)
-    return lambda path: extractor.extract(load_image(path, resize=resize))
+                              weights=feature_weights, colour=colour)
+    return lambda path: extractor.extract(load_image(path, resize=resize, colour=wants_colour(extractor)))

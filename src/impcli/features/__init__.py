@@ -32,13 +32,22 @@ def get_extractor(
     max_keypoints: int | None = 2048,
     device: str = "cpu",
     weights: str | os.PathLike[str] | None = None,
+    colour: bool = False,
 ) -> Extractor:
     """Build the extractor called `name` (case-insensitive); ImpError for an unknown name.
 
     `weights` is the weight file of learned extractors; types without weights ignore it,
-    as CPU-only types ignore `device`.
+    as CPU-only types ignore `device` and grey-only types (RootSIFT, SuperPoint) `colour`.
     """
-    return extractor_class(name).from_options(max_keypoints=max_keypoints, device=device, weights=weights)
+    return extractor_class(name).from_options(max_keypoints=max_keypoints, device=device, weights=weights,
+                                              colour=colour)
+
+
+def reads_colour(name: str) -> bool:
+    """Can the feature type `name` read colour images (ALIKED), or grey only (RootSIFT, SuperPoint)?"""
+    from .base import can_read_colour
+
+    return can_read_colour(extractor_class(name))
 
 
 def extractor_class(name: str) -> type:

@@ -389,11 +389,15 @@ class ALIKED:
 
     Defaults are the reference's: NMS radius 2 and score threshold 0.2, so an image gives at
     most `max_keypoints`, possibly fewer. A threshold <= 0 asks for exactly `max_keypoints`
-    (the best by score). Grey images enter the network as three equal channels, as the
-    reference does for grey input.
+    (the best by score). By default every image enters the network as three equal grey
+    channels, as the reference does for grey input (and as the test fixture checks). With
+    `colour` a colour image enters in colour (`LoadedImage.rgb`, from `load_image(colour=True)`),
+    as the network was trained; grey images stay grey. The README's Accuracy section compares the two.
     """
 
     name = "aliked"
+    #: The type can read colour (features.base.can_read_colour); `colour` says whether this one does.
+    reads_colour = True
     #: The default model's; each instance has its network's (64 for aliked-t16).
     descriptor_dim = MODELS[DEFAULT_MODEL].dim
 
@@ -404,8 +408,10 @@ class ALIKED:
         device: str | torch.device = "cpu",
         detection_threshold: float = 0.2,
         nms_radius: int = 2,
+        colour: bool = False,
     ) -> None:
         self.device = torch_device(device)
+        self.colour = bool(colour)
         self.net = net.to(self.device).eval()
         self.descriptor_dim = net.config.dim
         self.max_keypoints = check_max_keypoints(max_keypoints)
@@ -423,10 +429,19 @@ class ALIKED:
 
     @classmethod
     def from_options(
-        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None
+        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False
     ) -> "ALIKED":
         """Registry constructor."""
-        return cls.from_weights(weights, max_keypoints=max_keypoints, device=device)
+        return cls.from_weights(weights, max_keypoints=max_keypoints, device=device, colour=colour)
+
+    def _network_input(self, image: LoadedImage) -> torch.Tensor:
+        """(1, 3, h, w): the colour image when there is one and colour is on, else grey x 3."""
+        if self.colour and image.rgb is not None:
+            rgb = torch.from_numpy(np.ascontiguousarray(image.rgb, np.float32)).to(self.device)
+            return rgb.permute(2, 0, 1)[None]
+        h, w = image.gray.shape
+        gray = torch.from_numpy(np.ascontiguousarray(image.gray, np.float32)).to(self.device)
+        return gray.expand(1, 3, h, w)
 
     def extract(self, image: LoadedImage) -> Features:
         """Dense maps, DKD detection with sub-pixel refinement, then SDDH descriptors."""
@@ -435,11 +450,10 @@ class ALIKED:
         # No pixel survives the border removal, or no descriptor patch fits.
         if min(h, w) <= 2 * r or min(h, w) < self.net.config.kernel_size + 1:
             return Features.empty(image.original_size, self.descriptor_dim)
-        gray = torch.from_numpy(np.ascontiguousarray(image.gray, np.float32)).to(self.device)
         top_k = self.detection_threshold <= 0 and self.max_keypoints is not None
         limit = self.max_keypoints if self.max_keypoints is not None else MAX_KEYPOINTS_LIMIT
         with torch.inference_mode():
-            features, scores = self.net(gray.expand(1, 3, h, w))
+            features, scores = self.net(self._network_input(image))
             scores = scores[0, 0]
             xy, _ = detect_keypoints(scores, r, self.detection_threshold, limit, top_k)
             if len(xy) == 0:

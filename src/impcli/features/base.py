@@ -54,6 +54,17 @@ class Extractor(Protocol):
     def extract(self, image: LoadedImage) -> Features: ...
 
 
+def wants_colour(extractor: object) -> bool:
+    """Does this extractor read colour (`LoadedImage.rgb`)? An extractor says so with a true
+    `colour` attribute; the others are given grey only, which saves the colour copy."""
+    return bool(getattr(extractor, "colour", False))
+
+
+def can_read_colour(extractor_type: type) -> bool:
+    """Can this type of extractor read colour at all (class attribute `reads_colour`)?"""
+    return bool(getattr(extractor_type, "reads_colour", False))
+
+
 def check_max_keypoints(max_keypoints: int | None) -> int | None:
     """Validate a keypoint budget: a positive integer, or None for no limit."""
     return positive_int_or_none(max_keypoints, "max_keypoints")

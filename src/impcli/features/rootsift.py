@@ -41,8 +41,10 @@ class RootSIFT:
         self.sigma = float(sigma)
 
     @classmethod
-    def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None) -> "RootSIFT":
-        """Registry constructor; SIFT runs on the CPU and has no weights, so both are ignored."""
+    def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None,
+                     colour: bool = False) -> "RootSIFT":
+        """Registry constructor; SIFT runs on the CPU on grey images and has no weights, so the
+        other options are ignored."""
         return cls(max_keypoints=max_keypoints)
 
     def _sift(self) -> cv2.SIFT:

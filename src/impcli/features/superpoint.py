@@ -190,9 +190,9 @@ class SuperPoint:
 
     @classmethod
     def from_options(
-        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None
+        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False
     ) -> "SuperPoint":
-        """Registry constructor."""
+        """Registry constructor; SuperPoint reads grey images only, so `colour` is ignored."""
         return cls.from_weights(weights, max_keypoints=max_keypoints, device=device)
 
     def extract(self, image: LoadedImage) -> Features:

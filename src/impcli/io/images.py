@@ -50,12 +50,15 @@ class LoadedImage:
     gray: (h, w) float32 in [0, 1], the RESIZED image; scale: (sx, sy), the size of one resized
     pixel in original pixels; original_size: (width, height) before resizing (after EXIF
     orientation). Coordinates follow the pixel-centre convention, see `to_original`.
+    rgb: (h, w, 3) float32 in [0, 1], the same resized image in colour, when it was loaded with
+    ``colour=True`` from a colour source (None otherwise: grey sources stay grey).
     """
 
     gray: np.ndarray
     scale: tuple[float, float]
     original_size: tuple[int, int]
     path: str | None = None
+    rgb: np.ndarray | None = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -70,7 +73,7 @@ class LoadedImage:
 
 
 def load_image(source: ImageSource, resize: int | None = 1024,
-               max_pixels: int | None = DEFAULT_MAX_PIXELS) -> LoadedImage:
+               max_pixels: int | None = DEFAULT_MAX_PIXELS, colour: bool = False) -> LoadedImage:
     """Load an image file or array as grey float32, its long side at most `resize` pixels.
 
     `source` is a path (JPEG, PNG, PGM/PPM, TIFF, WebP, BMP, GIF) or a numpy array (uint8,
@@ -78,17 +81,38 @@ def load_image(source: ImageSource, resize: int | None = 1024,
     original size; images are never upscaled. A file of more than `max_pixels` pixels is
     refused before it is decoded (None: no limit); a JPEG at least twice the working size is
     decoded straight to a reduced size, so memory follows the working size, not the file's.
-    Raises ImpError on any unreadable input.
+    `colour` also keeps the resized colour image (`LoadedImage.rgb`) for extractors that
+    read colour (ALIKED). Raises ImpError on any unreadable input.
     """
     target = _check_resize(resize)
     if isinstance(source, np.ndarray):
-        gray, path, original = _gray_from_array(source, "array"), None, None
+        array, path, original = source, None, None
     elif isinstance(source, (str, os.PathLike)):
         path = os.fspath(source)
-        gray, original = _gray_from_file(Path(path), target, positive_int_or_none(max_pixels, "max_pixels"))
+        array, original = _decode_file(Path(path), target, positive_int_or_none(max_pixels, "max_pixels"))
     else:
         raise ImpError(f"cannot load an image from a {type(source).__name__}; give a path or a numpy array")
-    return _resized(gray, target, path, original)
+    name = path if path is not None else "array"
+    loaded = _resized(_gray_from_array(array, name), target, path, original)
+    if colour:
+        loaded.rgb = _colour_at(array, loaded.size, name)
+    return loaded
+
+
+def _colour_at(array: np.ndarray, size: tuple[int, int], name: str) -> np.ndarray | None:
+    """The colour channels of a decoded image at the working size `size`, float32 in [0, 1];
+    None for a grey image. Resized in the source type, so a large photo never exists as
+    float32 RGB at full size."""
+    if array.ndim != 3 or array.shape[2] < 3:
+        return None
+    rgb = array[:, :, :3]
+    if not rgb.dtype.isnative:
+        rgb = rgb.astype(rgb.dtype.newbyteorder("="))
+    if rgb.dtype not in (np.uint8, np.uint16):
+        rgb = _to_unit_range(rgb, name).astype(np.float32)
+    if (rgb.shape[1], rgb.shape[0]) != size:
+        rgb = cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(_to_unit_range(rgb, name), dtype=np.float32)
 
 
 def _check_resize(resize: int | None) -> int | None:
@@ -138,10 +162,10 @@ def _resized(gray: np.ndarray, target: int | None, path: str | None,
 # --- files -----------------------------------------------------------------------------------
 
 
-def _gray_from_file(path: Path, target: int | None, max_pixels: int | None) -> tuple[np.ndarray, tuple[int, int]]:
-    """Decode an image file to grey float32 in [0, 1], EXIF orientation applied.
+def _decode_file(path: Path, target: int | None, max_pixels: int | None) -> tuple[np.ndarray, tuple[int, int]]:
+    """Decode an image file to an array (grey, RGB or RGBA, its own type), EXIF orientation applied.
 
-    Returns the grey image (reduced already for a large JPEG, see `_draft`) and the
+    Returns the pixels (reduced already for a large JPEG, see `_draft`) and the
     (width, height) of the full image as displayed.
     """
     if not path.exists():
@@ -174,7 +198,7 @@ def _gray_from_file(path: Path, target: int | None, max_pixels: int | None) -> t
             raise ImpError(f"image too large to load safely: {path} ({_first_line(exc)})") from None
         except Exception as exc:  # noqa: BLE001 - Pillow's decoders raise many types for bad data
             raise ImpError(f"cannot read image {path}: {_first_line(exc)}") from None
-    return _gray_from_array(array, str(path)), (width, height)
+    return array, (width, height)
 
 
 #: Pillow's pixel limit is one global; it is lifted only while a file's header is read.

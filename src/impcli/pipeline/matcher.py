@@ -15,7 +15,7 @@ import torch
 from ..errors import ImpError
 from ..devices import precision_name, resolve_device, resolve_precision, set_threads
 from ..features import get_extractor
-from ..features.base import Features
+from ..features.base import Features, wants_colour
 from ..geometry.pose import implausible_camera
 from ..io.images import load_image
 from ..models.imp import IMP, load_model
@@ -90,14 +90,15 @@ class Matcher:
                 f"the matcher weights are for {model.config.features!r} features, not {o.features!r}"
             )
         self.extractor = get_extractor(o.features, max_keypoints=o.max_keypoints, device=str(self.device),
-                                       weights=o.feature_weights)
+                                       weights=o.feature_weights, colour=o.colour)
         if self.extractor.descriptor_dim != model.config.descriptor_dim:
             raise ImpError("the matcher weights do not fit the descriptor size of the features")
 
     # ---------------------------------------------------------------------------------------
     def extract(self, image: ImageInput) -> Features:
         """Features of one image (coordinates in original pixels)."""
-        loaded = load_image(image, resize=self.options.resize, max_pixels=self.options.max_pixels)
+        loaded = load_image(image, resize=self.options.resize, max_pixels=self.options.max_pixels,
+                            colour=wants_colour(self.extractor))
         return self.extractor.extract(loaded)
 
     def match(self, image0: ImageInput, image1: ImageInput, K0: Any = None, K1: Any = None) -> MatchResult:
