@@ -104,3 +104,13 @@ def test_where_weights_come_from_is_not_a_recorded_setting() -> None:
     recorded = MatcherOptions(weights="w.pt", feature_weights="sp.pth").to_dict()
     assert "weights" not in recorded and "feature_weights" not in recorded
     assert set(recorded) == set(FIELDS) - {"weights", "feature_weights"}
+
+
+@pytest.mark.parametrize("name", ["early_stop", "colour", "pooling"])
+def test_switches_take_true_or_false_only(name: str) -> None:
+    MatcherOptions(**{name: True})
+    MatcherOptions(**{name: False})
+    with pytest.raises(ImpError, match=f"{name} must be true or false, not 'red'"):
+        MatcherOptions(**{name: "red"})
+    with pytest.raises(ImpError, match="must be true or false"):
+        MatcherOptions(**{name: 1})

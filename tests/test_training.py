@@ -297,7 +297,8 @@ def test_held_out_validation_command_reports_bad_input_in_one_line(tiny_cache, r
     cases = [
         ([str(tmp_path / "missing.pt"), "--val", val], "matcher weights not found"),
         ([str(random_weights), "--val", str(tmp_path / "empty")], "no cache shards"),
-        ([str(random_weights), "--val", val, "--option", "colour=red"], "unknown matcher option colour"),
+        ([str(random_weights), "--val", val, "--option", "flavour=red"], "unknown matcher option flavour"),
+        ([str(random_weights), "--val", val, "--option", "early_stop=red"], "early_stop must be true or false"),
         ([str(random_weights), "--val", val, "--option", "mode=fast"], "unknown mode 'fast'"),
         ([str(random_weights), "--val", val, "--pairs", "0"], "at least 1"),
     ]

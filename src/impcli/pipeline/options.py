@@ -154,7 +154,11 @@ class MatcherOptions:
         if self.resize == 0:
             self.resize = None  # 0 keeps the original size, as on the command line
         for f in fields(self):
-            _check_value(f.name, getattr(self, f.name), f.metadata)
+            value = getattr(self, f.name)
+            # Switches given as text (--option early_stop=red) would otherwise read as true.
+            if f.type in ("bool", "bool | None") and value is not None and not isinstance(value, bool):
+                raise ImpError(f"{f.name} must be true or false, not {value!r}")
+            _check_value(f.name, value, f.metadata)
 
     @classmethod
     def check_names(cls, names) -> None:
