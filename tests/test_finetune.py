@@ -170,6 +170,8 @@ def test_the_command_reuses_the_reconstruction_resumes_and_refuses_overwrites(ti
     assert (root / "cli" / "w.pt").is_file() and (root / "cli" / "w.json").is_file()
     training = json.loads((root / "cli" / "w.json").read_text())["training"]
     assert training["data_fraction"] == 0.5 and len(training["data"]) == 1
+    # Options off by default stay out of the record, so runs made before them still resume.
+    assert "colour" not in json.loads((root / "cli" / "w.finetune" / "finetune.json").read_text())
 
     again = runner.invoke(cli, args)
     assert again.exit_code == 1 and "exists; give --force" in again.output

@@ -74,7 +74,8 @@ def _modes(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str,
               show_default=True, help="Fewer held-out pairs than this is an error.")
 @click.option("--modes", default="imp,eimp", show_default=True, callback=_modes,
               help="Matcher modes validated before and after.")
-@matcher_options(only=("features", "mode", "max_keypoints", "resize", "device", "threads", "feature_weights"),
+@matcher_options(only=("features", "mode", "max_keypoints", "resize", "device", "threads", "feature_weights",
+                       "colour"),
                  defaults={"max_keypoints": DEFAULTS["max_keypoints"], "resize": DEFAULTS["resize"],
                            "mode": DEFAULTS["mode"]})
 @click.option("--quiet", is_flag=True, help="No progress bars or notes; the table and the verdict only.")

@@ -73,6 +73,7 @@ class FinetuneConfig:
     # Features and the reconstruction's matcher (the labels are made with these keypoints).
     features: str = "rootsift"
     feature_weights: str | None = None
+    colour: bool = False  # ALIKED: extract from the colour images
     max_keypoints: int = 1024
     resize: int | None = 640
     mode: str = "eimp"  # matcher mode of the reconstruction
@@ -363,7 +364,9 @@ def finetune(photos: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], 
     run_dir.mkdir(parents=True, exist_ok=True)
     init, init_source = _initial_weights(cfg, run_dir, say)
     _check_settings(run_dir, {"photos": [str(f.resolve()) for f in folders], "init": str(init),
-                              **{k: v for k, v in asdict(cfg).items() if k not in _RERUN_MAY_CHANGE}})
+                              **{k: v for k, v in asdict(cfg).items() if k not in _RERUN_MAY_CHANGE
+                                 # recorded only when on, so runs made before the option still resume
+                                 and not (k == "colour" and not v)}})
     times: dict[str, float] = {}
 
     # 1. Reconstruct and label each folder.
@@ -556,7 +559,7 @@ def _label(folders: list[Path], names: list[str], cfg: FinetuneConfig, init: Pat
         cv2.setNumThreads(int(cfg.threads))  # SIFT and RANSAC; the Matcher sets torch's
     matcher = Matcher(MatcherOptions(features=cfg.features, mode=cfg.mode, max_keypoints=cfg.max_keypoints,
                                      resize=cfg.resize, threads=cfg.threads, device=cfg.device,
-                                     weights=str(init), feature_weights=cfg.feature_weights))
+                                     weights=str(init), feature_weights=cfg.feature_weights, colour=cfg.colour))
     mapper = MapperOptions(threads=cfg.threads or -1)  # one thread makes the models reproducible
     scenes, failed, labelled = [], {}, {}
     for folder, name in zip(folders, names):
