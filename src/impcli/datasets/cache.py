@@ -220,11 +220,11 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     ``progress`` prints a line per shard on stderr; ``on_progress(seeds done, seeds)`` is
     called after each shard instead, for a progress bar.
     """
+    from ..features import reads_colour
+
     repeated = repeated_probability(repeated)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    from ..features import reads_colour
-
     # No folder: procedural textures only, recorded as null so no folder can match it.
     tex = str(Path(texture_dir).resolve()) if texture_dir is not None else None
     spec = CacheSpec(tex, int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,

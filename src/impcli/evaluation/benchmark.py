@@ -188,7 +188,7 @@ def time_extraction(image0, image1, extractors: dict, resize: int | None = 1024,
     """
     from ..io.images import load_image
 
-    images = [load_image(image0, resize=resize, colour=True), load_image(image1, resize=resize, colour=True)]
+    images = [load_image(image0, resize=resize), load_image(image1, resize=resize)]
     rows = []
     for name, extractor in extractors.items():
         counts = [len(extractor.extract(image)) for image in images]  # warm-up

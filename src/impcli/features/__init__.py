@@ -44,10 +44,9 @@ def get_extractor(
 
 
 def reads_colour(name: str) -> bool:
-    """Can the feature type `name` read colour images (ALIKED), or grey only (RootSIFT, SuperPoint)?"""
-    from .base import can_read_colour
-
-    return can_read_colour(extractor_class(name))
+    """Can the feature type `name` read colour images (ALIKED, class attribute `reads_colour`),
+    or grey only (RootSIFT, SuperPoint)?"""
+    return bool(getattr(extractor_class(name), "reads_colour", False))
 
 
 def extractor_class(name: str) -> type:

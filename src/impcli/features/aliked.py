@@ -396,7 +396,7 @@ class ALIKED:
     """
 
     name = "aliked"
-    #: The type can read colour (features.base.can_read_colour); `colour` says whether this one does.
+    #: The type can read colour (features.reads_colour); `colour` says whether this one does.
     reads_colour = True
     #: The default model's; each instance has its network's (64 for aliked-t16).
     descriptor_dim = MODELS[DEFAULT_MODEL].dim

@@ -60,11 +60,6 @@ def wants_colour(extractor: object) -> bool:
     return bool(getattr(extractor, "colour", False))
 
 
-def can_read_colour(extractor_type: type) -> bool:
-    """Can this type of extractor read colour at all (class attribute `reads_colour`)?"""
-    return bool(getattr(extractor_type, "reads_colour", False))
-
-
 def check_max_keypoints(max_keypoints: int | None) -> int | None:
     """Validate a keypoint budget: a positive integer, or None for no limit."""
     return positive_int_or_none(max_keypoints, "max_keypoints")

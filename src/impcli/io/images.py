@@ -105,9 +105,7 @@ def _colour_at(array: np.ndarray, size: tuple[int, int], name: str) -> np.ndarra
     float32 RGB at full size."""
     if array.ndim != 3 or array.shape[2] < 3:
         return None
-    rgb = array[:, :, :3]
-    if not rgb.dtype.isnative:
-        rgb = rgb.astype(rgb.dtype.newbyteorder("="))
+    rgb = _native_order(array[:, :, :3])
     if rgb.dtype not in (np.uint8, np.uint16):
         rgb = _to_unit_range(rgb, name).astype(np.float32)
     if (rgb.shape[1], rgb.shape[0]) != size:
@@ -300,9 +298,7 @@ def _gray_from_array(array: np.ndarray, name: str) -> np.ndarray:
         raise ImpError(f"unsupported image shape {array.shape} for {name}: need HxW, HxWx3 or HxWx4")
     if array.size == 0:
         raise ImpError(f"image too small: {name} has shape {array.shape}")
-    if not array.dtype.isnative:
-        # Big-endian 16-bit data (PGM, some TIFFs) would not compare equal to np.uint16.
-        array = array.astype(array.dtype.newbyteorder("="))
+    array = _native_order(array)
     if array.ndim == 3 and array.dtype in (np.uint8, np.uint16):
         # A fixed scale per type: rows can be converted a block at a time, with the same result.
         gray = np.empty(array.shape[:2], np.float32)
@@ -314,6 +310,12 @@ def _gray_from_array(array: np.ndarray, name: str) -> np.ndarray:
     if unit.ndim == 3:
         unit = unit @ _LUMA
     return np.ascontiguousarray(unit, dtype=np.float32)
+
+
+def _native_order(array: np.ndarray) -> np.ndarray:
+    """`array` in this machine's byte order: big-endian 16-bit data (PGM, some TIFFs) would not
+    compare equal to np.uint16."""
+    return array if array.dtype.isnative else array.astype(array.dtype.newbyteorder("="))
 
 
 def _to_unit_range(array: np.ndarray, name: str) -> np.ndarray:
