@@ -235,3 +235,39 @@ def test_imp_viz_draws_a_model_from_above(run, tmp_path):
     # A folder that holds no model is one error line.
     result = CliRunner().invoke(cli, ["viz", str(tmp_path), "--out", str(tmp_path / "x.png")])
     assert result.exit_code == 1 and "holds no COLMAP model" in result.output
+
+
+def test_triangulation_into_a_reference_keeps_its_cameras(run, tmp_path):
+    """Other keypoints (IMP, 384 per image) triangulated into the module's model: hloc's
+    triangulation. Poses and intrinsics are the reference's, exactly; the points are new."""
+    out, result, _ = run
+    stages = Stages()
+    matcher = {**MATCHER, "mode": "imp", "max_keypoints": 384}
+    again = reconstruct(SCENE / "images", tmp_path, matcher, mapper=MapperOptions(threads=1), progress=stages,
+                        reference=out / "model")
+    assert again.mapping.registered == 5 and again.mapping.unregistered == []
+    assert again.mapping.points > 100 and again.mapping.mean_reprojection_error < 2
+    for name, pose in result.mapping.poses.items():
+        assert np.array_equal(again.mapping.poses[name].R, pose.R) and np.array_equal(again.mapping.poses[name].t, pose.t)
+    ours, theirs = pycolmap.Reconstruction(str(tmp_path / "model")), pycolmap.Reconstruction(str(out / "model"))
+    assert [c.params.tolist() for c in ours.cameras.values()] == [c.params.tolist() for c in theirs.cameras.values()]
+    assert max(len(image.points2D) for image in ours.images.values()) <= 384  # our keypoints, not the reference's
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["reference"] == str(out / "model") and summary["cameras"] == 1
+    assert stages.stages[-1] == ("mapping", 1)
+
+
+def test_a_reference_of_other_photos_is_one_error(run, tmp_path):
+    import shutil
+
+    out, _, _ = run
+    images = tmp_path / "images"
+    shutil.copytree(SCENE / "images", images)
+    (images / "0003.jpg").unlink()  # the reference holds an image this run does not
+    with pytest.raises(ImpError, match=r"holds 1 image\(s\) this run has no features for \(0003.jpg\)"):
+        reconstruct(images, tmp_path / "o", MATCHER, mapper=MapperOptions(threads=1), reference=out / "model")
+    with pytest.raises(ImpError, match="cannot read the model"):
+        reconstruct(SCENE / "images", tmp_path / "o2", MATCHER, reference=tmp_path)
+    result = CliRunner().invoke(cli, ["reconstruct", str(SCENE / "images"), "--out", str(tmp_path / "o3"),
+                                      "--reference", str(out / "model"), "--K", "500,500,240,160", "--mapper", "global"])
+    assert result.exit_code == 1 and "drop --K, --mapper" in result.output

@@ -130,9 +130,10 @@ def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
     pytest.importorskip("pycolmap", reason='SfM labelling needs pycolmap: pip install -e ".[colmap]"')
     from pathlib import Path
 
+    import json
+
     from impcli.datasets.cache import load_cache
     from impcli.datasets.sfm import build_sfm_cache
-    from impcli.geometry.epipolar import essential_from_pose, fundamental_from_essential, sampson_distance
 
     from impcli.reconstruction import MapperOptions
 
@@ -143,8 +144,27 @@ def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
     # No intrinsics are given (as for any photo collection): most views register.
     assert report.images == 5 and report.registered >= 4
     assert report.candidate_pairs >= 6 and report.pairs == 6
-    pairs = load_cache(tmp_path / "cache")
-    assert len(pairs) == 6
+    _check_labels(load_cache(tmp_path / "cache"), 6)
+    # A second run over the same folders reuses the reconstruction and the shards.
+    again = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work", matcher, max_pairs=6, min_shared=20,
+                            mapper=MapperOptions(threads=1))
+    assert again.pairs == 6
+    # Other keypoints on the cameras of that model: triangulated into it, not mapped again.
+    other = {**matcher, "mode": "imp", "max_keypoints": 384}
+    known = build_sfm_cache(photos, tmp_path / "cache384", tmp_path / "work384", other, max_pairs=6, min_shared=20,
+                            mapper=MapperOptions(threads=1), reference=tmp_path / "work" / "model")
+    assert known.registered == report.registered and known.pairs == 6
+    labels = load_cache(tmp_path / "cache384")
+    _check_labels(labels, 6)
+    assert max(len(labels[k]["keypoints0"]) for k in range(6)) <= 384
+    spec = json.loads((tmp_path / "cache384" / "cache.json").read_text())
+    assert spec["reference"] == str(tmp_path / "work" / "model") and spec["max_keypoints"] == 384
+
+
+def _check_labels(pairs, count: int) -> None:
+    from impcli.geometry.epipolar import essential_from_pose, fundamental_from_essential, sampson_distance
+
+    assert len(pairs) == count
     unmatched = 0
     for k in range(len(pairs)):
         item = pairs[k]
@@ -158,10 +178,6 @@ def test_a_photo_folder_becomes_a_training_cache(tmp_path) -> None:
         assert np.median(d) < 1.0 and np.all(d < 6.0)
         assert not (item["unmatched0"][m[:, 0]].any() or item["unmatched1"][m[:, 1]].any())
     assert unmatched > 0
-    # A second run over the same folders reuses the reconstruction and the shards.
-    again = build_sfm_cache(photos, tmp_path / "cache", tmp_path / "work", matcher, max_pairs=6, min_shared=20,
-                            mapper=MapperOptions(threads=1))
-    assert again.pairs == 6
 
 
 def test_imp_data_sfm_labels_each_folder_and_goes_on_past_a_bad_one(tmp_path) -> None:
@@ -189,3 +205,18 @@ def test_imp_data_sfm_labels_each_folder_and_goes_on_past_a_bad_one(tmp_path) ->
     assert scene["scene"] == "fountain" and scene["pairs"] == 4
     assert len(list((tmp_path / "cache" / "fountain").glob("shard_*.npz"))) == 1
     assert "fountain" in result.output
+    # --reference: a folder of models by photo folder name (this run's work root), or a model.
+    base = ["data", "sfm", str(photos), "--max-keypoints", "384", "--resize", "0", "--threads", "1",
+            "--max-pairs", "4", "--min-shared", "20", "--quiet"]
+    result = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "known"), "--reference",
+                                      str(tmp_path / "cache" / ".sfm"), "--json", str(tmp_path / "k.json")])
+    assert result.exit_code == 0, result.output
+    (scene,) = json.loads((tmp_path / "k.json").read_text())["scenes"]
+    assert scene["registered"] == report["scenes"][0]["registered"] and scene["pairs"] == 4
+    result = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "none"), "--reference", str(empty),
+                                      "--json", str(tmp_path / "n.json")])
+    assert result.exit_code == 2  # the folder failed, with the reason
+    assert "no reference model for fountain" in json.loads((tmp_path / "n.json").read_text())["failed"]["fountain"]
+    result = CliRunner().invoke(cli, [*base, str(empty), "--out", str(tmp_path / "two"), "--reference",
+                                      str(tmp_path / "cache" / ".sfm" / "fountain" / "model")])
+    assert result.exit_code == 1 and "is one model" in result.output

@@ -158,6 +158,22 @@ def _auto_pairs(count: int) -> str:
     return "exhaustive" if count <= 30 else "retrieval:15"
 
 
+def _is_model(folder: Path) -> bool:
+    return any((folder / f"cameras.{ext}").is_file() for ext in ("bin", "txt"))
+
+
+def _reference_for(root: Path | None, name: str) -> Path | None:
+    """The reference model of photo folder `name`: ROOT itself, ROOT/<name>/model or ROOT/<name>."""
+    if root is None or _is_model(root):
+        return root
+    for candidate in (root / name / "model", root / name):
+        if _is_model(candidate):
+            return candidate
+    from ..errors import ImpError
+
+    raise ImpError(f"no reference model for {name} under {root} (looked for {root / name / 'model'} and {root / name})")
+
+
 @data.command("sfm")
 @click.argument("photos", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
@@ -177,6 +193,10 @@ def _auto_pairs(count: int) -> str:
 @click.option("--unmatched-px", type=click.FloatRange(min=0.0, min_open=True), default=8.0, show_default=True,
               help="A triangulated keypoint is unmatched when no keypoint lies this close to its projection.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the pair draw.")
+@click.option("--reference", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Known cameras: a COLMAP model of the photos (one folder), or a folder holding one per "
+                   "photo folder as REFERENCE/<name>/model (another run's --work). Matches are triangulated "
+                   "into it; nothing is mapped.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the per-folder report here.")
 @matcher_options(only=("features", "mode", "max_keypoints", "resize", "device", "threads", "weights",
@@ -184,7 +204,8 @@ def _auto_pairs(count: int) -> str:
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
 def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: str, max_pairs: int, min_shared: int,
-        match_px: float, unmatched_px: float, seed: int, json_path: Path | None, quiet: bool, **kwargs) -> None:
+        match_px: float, unmatched_px: float, seed: int, reference: Path | None, json_path: Path | None, quiet: bool,
+        **kwargs) -> None:
     """Label real photographs for training, with no depth and no poses: reconstruct each PHOTOS
     folder with our keypoints (imp reconstruct), then turn the model's tracks into matches and
     unmatched keypoints, and its cameras into poses (module impcli.datasets.sfm).
@@ -193,6 +214,8 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     Example (every scene of a collection, one cache each, then train on them):
       imp data sfm photos/* --out cache/sfm
       imp train --data cache/sfm/buddha --data cache/sfm/sceaux --data cache/train --init weights/imp_rootsift.pt --out runs/ft
+      # the same folders for ALIKED, on the cameras of the models made above
+      imp data sfm photos/* --out cache/sfm_aliked --features aliked --reference cache/sfm/.sfm
     """
     from rich.table import Table
 
@@ -207,6 +230,9 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     names = [folder.resolve().name for folder in photos]
     if len(set(names)) != len(names):
         raise ImpError("two photo folders share a name; their caches would collide under --out")
+    if reference is not None and _is_model(reference) and len(photos) > 1:
+        raise ImpError(f"--reference {reference} is one model; for several folders give a folder of models "
+                       "(REFERENCE/<name>/model)")
     work_root = work_dir or out_dir / ".sfm"
     matcher = build_matcher(pop_matcher_options(kwargs))
     # --threads bounds the mapper too (and one thread makes its models reproducible).
@@ -219,7 +245,7 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
                 report = build_sfm_cache(folder, out_dir / name, work_root / name, matcher, pairs=spec,
                                          max_pairs=max_pairs, min_shared=min_shared, seed=seed, match_px=match_px,
                                          unmatched_px=unmatched_px, mapper=mapper,
-                                         progress=RichStages(bars))
+                                         progress=RichStages(bars), reference=_reference_for(reference, name))
         except (ImpError, OSError) as exc:  # a folder with no model or no pairs must not stop the others
             failures[name] = str(exc).splitlines()[0]
             stderr_console(quiet).print(f"{name}: {failures[name]}")

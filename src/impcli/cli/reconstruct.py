@@ -23,6 +23,7 @@ Examples:
   imp reconstruct frames/ --out model/ --pairs sequential:10 --camera shared
   imp reconstruct photos/ --out model/ --K 1380,1382,760,503 --mapper global
   imp reconstruct /shared/photos --out /shared/model --scheduler tcp://head:8786
+  imp reconstruct photos/ --out aliked/ --features aliked --reference model/model
 
 \b
 --pairs: exhaustive (every pair; up to a few hundred images), sequential:N (each
@@ -34,6 +35,11 @@ Writes DIR/model (COLMAP binary), DIR/model-text, DIR/summary.json, DIR/topview.
 (cameras and points from above), DIR/pairs.txt, and the batch files DIR/features.h5,
 DIR/matches.h5 (hloc's layout) and DIR/database.db. Rerunning the same command reuses
 the features and matches already done.
+
+\b
+--reference MODEL keeps the cameras of a COLMAP model of the same photos (poses and
+intrinsics, as hloc's triangulation does): the matches are triangulated into it and
+nothing is mapped, so --camera, --K, --cameras and --mapper do not apply.
 """
 
 
@@ -54,13 +60,15 @@ the features and matches already done.
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental", show_default=True,
               help="pycolmap's incremental mapper or its global one (GLOMAP).")
 @click.option("--mapper-threads", type=int, default=-1, show_default=True, help="Mapper threads (-1: all).")
+@click.option("--reference", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="A COLMAP model of these photos: triangulate into its cameras instead of mapping.")
 @matcher_options
 @cluster_options
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or summary; only errors.")
 @user_errors
 def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: str, K_value: str | None,
                         cameras_file: Path | None, no_exif: bool, refine_intrinsics: bool | None, mapper: str,
-                        mapper_threads: int, quiet: bool, **kwargs: Any) -> None:
+                        mapper_threads: int, reference: Path | None, quiet: bool, **kwargs: Any) -> None:
     """Reconstruct the photos under IMAGES: matches by IMP / EIMP, mapping by pycolmap."""
     from ..batch import output_lock
     from ..reconstruction import CameraOptions, MapperOptions, reconstruct
@@ -69,6 +77,12 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
     from .progress import RichStages, stage_bars
     from .common import build_matcher
 
+    if reference is not None:
+        clashing = [name for name, given in (("--K", K_value), ("--cameras", cameras_file),
+                                              ("--camera", camera_mode != "auto"), ("--mapper", mapper != "incremental"),
+                                              ("--refine-intrinsics", refine_intrinsics is not None)) if given]
+        if clashing:
+            fail(f"--reference keeps the model's cameras and maps nothing: drop {', '.join(clashing)}")
     cameras = CameraOptions(
         mode=camera_mode, K=parse_intrinsics(K_value, "--K") if K_value else None,
         known=read_intrinsics_file(cameras_file) if cameras_file else None, use_exif=not no_exif,
@@ -81,7 +95,7 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
         try:
             with sigterm_as_interrupt(), stage_bars(quiet) as bars:
                 run = reconstruct(images, out_dir, matcher, pairs=pairs, cameras=cameras, mapper=mapping,
-                                  progress=RichStages(bars), engine=engine)
+                                  progress=RichStages(bars), engine=engine, reference=reference)
         except KeyboardInterrupt:
             fail("interrupted; rerun the same command to resume from the features and matches done",
                  EXIT_INTERRUPTED)

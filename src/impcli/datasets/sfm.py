@@ -299,12 +299,15 @@ class SfmSceneReport:
 def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, matcher: Any = None, *,
                     pairs: str = "exhaustive", max_pairs: int = 400, min_shared: int = 30, seed: int = 0,
                     match_px: float = 3.0, unmatched_px: float = 8.0, mapper: Any = None,
-                    progress: Any = None) -> SfmSceneReport:
+                    progress: Any = None, reference: str | Path | None = None) -> SfmSceneReport:
     """Reconstruct a photo folder (in `work`, resumable) and write its labelled pairs to `cache`.
 
     `matcher`: a Matcher, MatcherOptions or keyword arguments for one; its features are the
     cache's features (extracted once, for the reconstruction and the labels alike).
     `mapper`: reconstruction.MapperOptions (one thread makes the model reproducible).
+    `reference`: a COLMAP model of the folder whose cameras are kept: our matches are only
+    triangulated into it, nothing is mapped (the way to label a second feature type on the
+    cameras of a first).
     """
     import time
 
@@ -315,7 +318,8 @@ def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, mat
     pycolmap = import_pycolmap()
     photos, work = Path(photos), Path(work)
     start = time.perf_counter()
-    run = reconstruct(photos, work, matcher, pairs=pairs, mapper=mapper or MapperOptions(), progress=progress)
+    run = reconstruct(photos, work, matcher, pairs=pairs, mapper=mapper or MapperOptions(), progress=progress,
+                      reference=reference)
     reconstruct_s = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -333,6 +337,8 @@ def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, mat
             "match_px": match_px, "unmatched_px": unmatched_px}
     if settings.get("colour"):
         spec["colour"] = True
+    if reference is not None:
+        spec["reference"] = str(reference)
     write_sfm_cache(cache, records, spec)
     return SfmSceneReport(
         scene=photos.name, images=run.mapping.images, registered=run.mapping.registered, points=run.mapping.points,

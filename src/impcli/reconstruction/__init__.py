@@ -13,13 +13,13 @@ step other jobs call on their own databases), `pipeline` (the whole run), `scori
 
 from __future__ import annotations
 
-from .mapping import MAPPERS, MapperOptions, MappingResult, map_database, read_model_poses
+from .mapping import MAPPERS, MapperOptions, MappingResult, map_database, read_model_poses, triangulate_database
 from .pairs import PairsSpec, exhaustive_pairs, make_pairs, parse_pairs_spec, retrieval_recall, sequential_pairs
 from .pipeline import CameraOptions, ReconstructionRun, reconstruct, verified_inliers
 from .scoring import CameraPose, ReconstructionScore, score_reconstruction
 
 __all__ = [
     "MAPPERS", "CameraOptions", "CameraPose", "MapperOptions", "MappingResult", "PairsSpec", "ReconstructionRun",
-    "ReconstructionScore", "exhaustive_pairs", "make_pairs", "map_database", "parse_pairs_spec", "read_model_poses",
+    "ReconstructionScore", "exhaustive_pairs", "make_pairs", "map_database", "parse_pairs_spec", "read_model_poses", "triangulate_database",
     "reconstruct", "retrieval_recall", "score_reconstruction", "sequential_pairs", "verified_inliers",
 ]

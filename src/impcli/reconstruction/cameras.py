@@ -18,6 +18,7 @@ import sqlite3
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -155,31 +156,82 @@ def assign_cameras(database: str | os.PathLike[str], priors: Mapping[str, Camera
     db = pycolmap.Database.open(str(database))
     try:
         images = sorted(db.read_all_images(), key=lambda image: image.image_id)
-        missing = [image.name for image in images if image.name not in priors]
-        if missing:
-            raise ImpError(f"no camera prior for {missing[0]}")
+    finally:
+        db.close()
+    missing = [image.name for image in images if image.name not in priors]
+    if missing:
+        raise ImpError(f"no camera prior for {missing[0]}")
+    cameras = {}
+    for image in images:
+        prior = priors[image.name]
+        camera = colmap_camera(pycolmap, ColmapImage(image.name, prior.size, np.zeros((0, 2)), prior.K))
+        camera.has_prior_focal_length = prior.K is not None
+        camera.camera_id = images[0].camera_id if shared else image.camera_id
+        cameras[image.name] = camera
+    return _rewrite_cameras(pycolmap, Path(database), cameras)
+
+
+def cameras_from_model(database: str | os.PathLike[str], model: Any) -> int:
+    """Give each database image the camera, rig and frame ids (and the camera's model and
+    parameters) that the pycolmap Reconstruction `model` holds for the image of the same name,
+    as triangulation into known cameras needs. Images the model does not hold keep their
+    cameras' parameters under ids the model does not use. Returns the cameras left."""
+    pycolmap = import_pycolmap()
+    if any(rig.num_sensors() > 1 for rig in model.rigs.values()):
+        raise ImpError("reference models with multi-camera rigs are not supported")
+    known = {image.name: image for image in model.images.values()}
+    db = pycolmap.Database.open(str(database))
+    try:
+        images = sorted(db.read_all_images(), key=lambda image: image.image_id)
+        own = {image.camera_id: db.read_camera(image.camera_id) for image in images if image.name not in known}
+    finally:
+        db.close()
+    free = max([*model.cameras.keys(), *own.keys(), 0]) + 1
+    for number, camera in enumerate(own.values()):
+        camera.camera_id = free + number
+    cameras = {image.name: model.cameras[known[image.name].camera_id] if image.name in known else own[image.camera_id]
+               for image in images}
+    rigs = {rig.ref_sensor_id.id: rig_id for rig_id, rig in model.rigs.items()}
+    frames = {name: image.frame_id for name, image in known.items()}
+    return _rewrite_cameras(pycolmap, Path(database), cameras, rigs, frames)
+
+
+def _rewrite_cameras(pycolmap: Any, database: Path, cameras: Mapping[str, Any],
+                     rig_ids: Mapping[int, int] | None = None, frame_ids: Mapping[str, int] | None = None) -> int:
+    """Put each image (by name) on the given camera (its camera_id kept), with one rig per
+    camera and one frame per image; cameras no image uses are deleted. rig_ids (camera id ->
+    rig id) and frame_ids (image name -> frame id) fix those ids where given."""
+    rig_ids, frame_ids = rig_ids or {}, frame_ids or {}
+    db = pycolmap.Database.open(str(database))
+    try:
+        # Images with fixed ids first, so that new ids are drawn above theirs.
+        images = sorted(db.read_all_images(), key=lambda image: (image.name not in frame_ids, image.image_id))
         db.clear_frames()  # frames point at rigs, rigs at cameras: rebuilt below
         db.clear_rigs()
         rig_of: dict[int, int] = {}  # camera id -> rig id
         for image in images:
-            prior = priors[image.name]
-            camera = colmap_camera(pycolmap, ColmapImage(image.name, prior.size, np.zeros((0, 2)), prior.K))
-            camera.has_prior_focal_length = prior.K is not None
-            camera.camera_id = images[0].camera_id if shared else image.camera_id
+            camera = cameras[image.name]
             if camera.camera_id not in rig_of:
-                db.update_camera(camera)
+                if db.exists_camera(camera.camera_id):
+                    db.update_camera(camera)
+                else:
+                    db.write_camera(camera, use_camera_id=True)
                 rig = pycolmap.Rig()
                 rig.add_ref_sensor(camera.sensor_id)
-                rig_of[camera.camera_id] = db.write_rig(rig)
+                if camera.camera_id in rig_ids:
+                    rig.rig_id = rig_ids[camera.camera_id]
+                rig_of[camera.camera_id] = db.write_rig(rig, use_rig_id=camera.camera_id in rig_ids)
             image.camera_id = camera.camera_id
             frame = pycolmap.Frame()
             frame.rig_id = rig_of[camera.camera_id]
             frame.add_data_id(image.data_id)  # the data id names the camera: set it first
-            image.frame_id = db.write_frame(frame)
+            if image.name in frame_ids:
+                frame.frame_id = frame_ids[image.name]
+            image.frame_id = db.write_frame(frame, use_frame_id=image.name in frame_ids)
             db.update_image(image)
     finally:
         db.close()
-    _delete_unused_cameras(Path(database))
+    _delete_unused_cameras(database)
     return len(rig_of)
 
 

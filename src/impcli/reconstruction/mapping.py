@@ -168,14 +168,8 @@ def map_database(database: str | os.PathLike[str], images: str | os.PathLike[str
     the reason.
     """
     pycolmap = import_pycolmap()
-    database, images, out = Path(database), Path(images), Path(out)
-    if not database.is_file():
-        raise ImpError(f"COLMAP database not found: {database}")
-    if not images.is_dir():
-        raise ImpError(f"image folder not found: {images}")
-    work = out / ".mapping"
-    shutil.rmtree(work, ignore_errors=True)  # an interrupted run's partial models
-    work.mkdir(parents=True)
+    database, images, out = _checked_inputs(database, images, out)
+    work = _fresh(out / ".mapping")  # an interrupted run's partial models go
     start = time.perf_counter()
     try:
         with quiet_logs(pycolmap):
@@ -185,33 +179,112 @@ def map_database(database: str | os.PathLike[str], images: str | os.PathLike[str
         if not models:
             raise ImpError(f"no reconstruction: {_no_model_reason(pycolmap, database, options.min_num_matches)}")
         best = max(models.values(), key=lambda model: (model.num_reg_images(), model.num_points3D()))
-        model_dir, text_dir = out / MODEL_DIR, out / MODEL_TEXT_DIR
-        for folder in (model_dir, text_dir):
-            shutil.rmtree(folder, ignore_errors=True)
-            folder.mkdir(parents=True)
-        best.write_binary(str(model_dir))
-        best.write_text(str(text_dir))
+        return _written(pycolmap, best, database, out, elapsed)
     finally:
         with contextlib.suppress(OSError):
             shutil.rmtree(work)
-    poses = model_poses(best)
+
+
+def triangulate_database(database: str | os.PathLike[str], images: str | os.PathLike[str],
+                         out: str | os.PathLike[str], reference: str | os.PathLike[str],
+                         options: MapperOptions = MapperOptions()) -> MappingResult:
+    """Known cameras: triangulate the database's matches into the poses and intrinsics of the
+    COLMAP model in `reference` (hloc's triangulation), instead of mapping. Poses and intrinsics
+    stay as they are; only 3D points are made, then refined.
+
+    Every image of the reference must be in the database, at the reference camera's size (the
+    same photos); the database's images are put on the reference's cameras (it is rewritten),
+    and those the reference does not hold are `unregistered`. Writes and returns as
+    `map_database` does.
+    """
+    from .cameras import cameras_from_model  # cameras.py imports this module
+
+    pycolmap = import_pycolmap()
+    database, images, out = _checked_inputs(database, images, out)
+    model = read_model(reference)
+    _check_reference(pycolmap, model, database, reference)
+    cameras_from_model(database, model)
+    work = _fresh(out / ".triangulation")
+    opts = _incremental_options(pycolmap, options)
+    start = time.perf_counter()
+    try:
+        with quiet_logs(pycolmap):
+            triangulated = pycolmap.triangulate_points(model, database, images, work, clear_points=True,
+                                                       options=opts, refine_intrinsics=False)
+        elapsed = time.perf_counter() - start
+        if triangulated.num_points3D() == 0:
+            raise ImpError(f"no 3D point could be triangulated into {reference}: "
+                           f"{_no_model_reason(pycolmap, database, options.min_num_matches)}")
+        return _written(pycolmap, triangulated, database, out, elapsed)
+    finally:
+        with contextlib.suppress(OSError):
+            shutil.rmtree(work)
+
+
+def _checked_inputs(database: str | os.PathLike[str], images: str | os.PathLike[str],
+                    out: str | os.PathLike[str]) -> tuple[Path, Path, Path]:
+    database, images, out = Path(database), Path(images), Path(out)
+    if not database.is_file():
+        raise ImpError(f"COLMAP database not found: {database}")
+    if not images.is_dir():
+        raise ImpError(f"image folder not found: {images}")
+    return database, images, out
+
+
+def _fresh(folder: Path) -> Path:
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    return folder
+
+
+def _check_reference(pycolmap: Any, model: Any, database: Path, reference: str | os.PathLike[str]) -> None:
+    """The reference must describe the database's photos: the same names, the same sizes."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        ours = {image.name: image.camera_id for image in db.read_all_images()}
+        sizes = {camera.camera_id: (camera.width, camera.height) for camera in db.read_all_cameras()}
+    finally:
+        db.close()
+    theirs = {image.name: image.camera_id for image in model.images.values()}
+    missing = sorted(set(theirs) - set(ours))
+    if missing:
+        raise ImpError(f"the reference model {reference} holds {len(missing)} image(s) this run has no features for "
+                       f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}): give it the same photos")
+    for name, camera_id in theirs.items():
+        camera = model.cameras[camera_id]
+        if (camera.width, camera.height) != sizes[ours[name]]:
+            w, h = sizes[ours[name]]
+            raise ImpError(f"the reference model's camera for {name} is {camera.width} x {camera.height} pixels, "
+                           f"the image {w} x {h}: the reference must be of the same photos at their size")
+
+
+def _written(pycolmap: Any, model: Any, database: Path, out: Path, elapsed: float) -> MappingResult:
+    """Write OUT/model and OUT/model-text and summarise the model against the database's images."""
+    model_dir, text_dir = _fresh(out / MODEL_DIR), _fresh(out / MODEL_TEXT_DIR)
+    model.write_binary(str(model_dir))
+    model.write_text(str(text_dir))
+    poses = model_poses(model)
     names = _database_image_names(pycolmap, database)
     return MappingResult(
         model_dir=model_dir, text_dir=text_dir, images=len(names), registered=len(poses),
-        points=int(best.num_points3D()), mean_track_length=float(best.compute_mean_track_length()),
-        mean_reprojection_error=float(best.compute_mean_reprojection_error()),
+        points=int(model.num_points3D()), mean_track_length=float(model.compute_mean_track_length()),
+        mean_reprojection_error=float(model.compute_mean_reprojection_error()),
         unregistered=[name for name in names if name not in poses], poses=poses, time_s=elapsed,
     )
 
 
-def read_model_poses(model_dir: str | os.PathLike[str]) -> dict[str, CameraPose]:
-    """The registered poses of a model written by `map_database` (or by COLMAP)."""
+def read_model(model_dir: str | os.PathLike[str]) -> Any:
+    """A COLMAP model folder (binary or text) as a pycolmap.Reconstruction, or one ImpError."""
     pycolmap = import_pycolmap()
     path = Path(model_dir)
     if not path.is_dir():
         raise ImpError(f"model folder not found: {model_dir}")
     try:
-        reconstruction = pycolmap.Reconstruction(str(path))
+        return pycolmap.Reconstruction(str(path))
     except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
         raise ImpError(f"cannot read the model in {model_dir}: {str(exc).splitlines()[0] if str(exc) else exc}") from None
-    return model_poses(reconstruction)
+
+
+def read_model_poses(model_dir: str | os.PathLike[str]) -> dict[str, CameraPose]:
+    """The registered poses of a model written by `map_database` (or by COLMAP)."""
+    return model_poses(read_model(model_dir))

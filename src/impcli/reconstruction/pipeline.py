@@ -6,7 +6,8 @@ Stages, each timed and reported to a `Progress` (the batch engine's protocol):
 2. pairs (exhaustive, sequential, retrieval on the cached features, or a file) -> OUT/pairs.txt;
 3. matching with IMP / EIMP and two-view geometry (OUT/matches.h5, resumable);
 4. the COLMAP database OUT/database.db (batch export) with the cameras assigned here;
-5. mapping (:func:`.mapping.map_database`) -> OUT/model, OUT/model-text;
+5. mapping (:func:`.mapping.map_database`) -> OUT/model, OUT/model-text; or, given a reference
+   model of the same photos, triangulation into its known cameras (:func:`.mapping.triangulate_database`);
 
 and OUT/summary.json, OUT/topview.png (cameras and points from above, :mod:`.topview`). A rerun after an interrupt skips the images and pairs already done;
 the database and the model are rebuilt (seconds, against minutes of matching).
@@ -30,7 +31,7 @@ from ..batch.runner import MatcherLike, as_matcher
 from ..io.pairs import PairEntry
 from ..io.results import write_json_atomic
 from .cameras import CameraPrior, assign_cameras, camera_priors, shares_camera
-from .mapping import MapperOptions, MappingResult, import_pycolmap, map_database
+from .mapping import MapperOptions, MappingResult, import_pycolmap, map_database, read_model, triangulate_database
 from .pairs import Pair, PairsSpec, list_images, make_pairs, parse_pairs_spec
 from .topview import write_top_view
 
@@ -61,6 +62,7 @@ class ReconstructionRun:
     failed_images: dict[str, str]
     failed_pairs: int
     stage_s: dict[str, float] = field(default_factory=dict)
+    reference: str | None = None  # the model whose cameras were kept, if any
 
     @property
     def total_s(self) -> float:
@@ -70,6 +72,8 @@ class ReconstructionRun:
         data = self.mapping.to_dict()
         data.update({"pairs": len(self.pairs), "cameras": self.cameras, "failed_images": self.failed_images,
                      "failed_pairs": self.failed_pairs, "time_s": {**self.stage_s, "total": self.total_s}})
+        if self.reference is not None:
+            data["reference"] = self.reference
         return data
 
 
@@ -132,15 +136,19 @@ def _done(progress: Progress) -> None:
 def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], matcher: MatcherLike = None, *,
                 pairs: str | PairsSpec = "exhaustive", cameras: CameraOptions = CameraOptions(),
                 mapper: MapperOptions = MapperOptions(), progress: Progress | None = None,
-                engine: Any = None) -> ReconstructionRun:
+                engine: Any = None, reference: str | os.PathLike[str] | None = None) -> ReconstructionRun:
     """Reconstruct the images under `images` into OUT; see the module docstring for the stages.
 
     `matcher` is a Matcher, MatcherOptions or keyword arguments for one (IMP or EIMP).
     Images that fail to load or register are listed, not fatal; no model is an ImpError.
     `engine` runs stages 1 and 3: anything with the batch engine's `extract` and `match`
     (such as :class:`impcli.cluster.ClusterEngine`); None runs them in this process.
+    `reference`: a COLMAP model of these photos whose cameras are kept (poses and intrinsics):
+    points are triangulated into it instead of mapping, and `cameras` is not used.
     """
     import_pycolmap()  # before any matching: the last stage needs it
+    # A bad reference fails now, not after the matching.
+    reference_cameras = None if reference is None else len(read_model(reference).cameras)
     progress = progress or NoProgress()
     spec = parse_pairs_spec(pairs) if isinstance(pairs, str) else pairs
     folder, out = Path(images), Path(out)
@@ -190,8 +198,13 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     clock.stage("database", start)
 
     refine = cameras.refine if cameras.refine is not None else not all(p.fixed for p in priors.values())
-    _one_step(progress, "mapping", mapper.mapper)
-    result = map_database(database, folder, out, MapperOptions(**{**mapper.__dict__, "refine_intrinsics": refine}))
+    if reference is None:
+        _one_step(progress, "mapping", mapper.mapper)
+        result = map_database(database, folder, out, MapperOptions(**{**mapper.__dict__, "refine_intrinsics": refine}))
+    else:
+        _one_step(progress, "mapping", f"triangulation into {reference}")
+        result = triangulate_database(database, folder, out, reference, mapper)
+        written = reference_cameras
     _done(progress)
     clock.times["mapping"] = result.time_s
     # Images the export left out (every pair failed) are unregistered too.
@@ -199,7 +212,8 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     result.images = len(names)
 
     write_top_view(result.model_dir, out / TOP_VIEW_FILE)
-    run = ReconstructionRun(result, chosen, written, dict(counts.bad_images), counts.failed, clock.times)
+    run = ReconstructionRun(result, chosen, written, dict(counts.bad_images), counts.failed, clock.times,
+                            None if reference is None else str(reference))
     write_json_atomic(out / SUMMARY_FILE, run.to_dict())
     return run
 
