@@ -271,3 +271,8 @@ def test_a_reference_of_other_photos_is_one_error(run, tmp_path):
     result = CliRunner().invoke(cli, ["reconstruct", str(SCENE / "images"), "--out", str(tmp_path / "o3"),
                                       "--reference", str(out / "model"), "--K", "500,500,240,160", "--mapper", "global"])
     assert result.exit_code == 1 and "drop --K, --mapper" in result.output
+    result = CliRunner().invoke(cli, ["reconstruct", str(SCENE / "images"), "--out", str(tmp_path / "o4"),
+                                      "--reference", str(out / "model"), "--max-keypoints", "256", "--resize", "0",
+                                      "--threads", "1"])
+    assert result.exit_code == 0, result.output
+    assert f"kept from {out / 'model'}" in result.output and "registered: 5 / 5" in result.output

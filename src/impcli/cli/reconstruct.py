@@ -103,6 +103,8 @@ def reconstruct_command(images: Path, out_dir: Path, pairs: str, camera_mode: st
         return
     m, console = run.mapping, stdout_console()
     console.print(f"registered: {m.registered} / {m.images} images ({run.cameras} camera{'s' if run.cameras != 1 else ''})")
+    if run.reference:
+        console.print(f"cameras:    kept from {run.reference} (points triangulated, nothing mapped)")
     console.print(f"points:     {m.points:,} (mean track length {m.mean_track_length:.2f}, "
                   f"mean reprojection error {m.mean_reprojection_error:.2f} px)")
     times = ", ".join(f"{stage} {seconds:.1f} s" for stage, seconds in run.stage_s.items())
