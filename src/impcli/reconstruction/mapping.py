@@ -208,9 +208,13 @@ def triangulate_database(database: str | os.PathLike[str], images: str | os.Path
     opts = _incremental_options(pycolmap, options)
     start = time.perf_counter()
     try:
-        with quiet_logs(pycolmap):
-            triangulated = pycolmap.triangulate_points(model, database, images, work, clear_points=True,
-                                                       options=opts, refine_intrinsics=False)
+        try:
+            with quiet_logs(pycolmap):
+                triangulated = pycolmap.triangulate_points(model, database, images, work, clear_points=True,
+                                                           options=opts, refine_intrinsics=False)
+        except (ValueError, RuntimeError, IndexError) as exc:  # pycolmap's failed checks
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ImpError(f"triangulation into {reference} failed: {first}") from None
         elapsed = time.perf_counter() - start
         if triangulated.num_points3D() == 0:
             raise ImpError(f"no 3D point could be triangulated into {reference}: "
