@@ -276,3 +276,19 @@ def test_a_reference_of_other_photos_is_one_error(run, tmp_path):
                                       "--threads", "1"])
     assert result.exit_code == 0, result.output
     assert f"kept from {out / 'model'}" in result.output and "registered: 5 / 5" in result.output
+
+
+def test_a_failed_pycolmap_check_in_triangulation_is_one_error(run, tmp_path, monkeypatch):
+    import shutil
+
+    from impcli.reconstruction import triangulate_database
+
+    out, _, _ = run
+    shutil.copy(out / "database.db", tmp_path / "database.db")
+
+    def failing(*args, **kwargs):
+        raise ValueError("[reconstruction.cc:302] Check failed: existing_camera.model_id == camera.model_id\nmore")
+
+    monkeypatch.setattr(pycolmap, "triangulate_points", failing)
+    with pytest.raises(ImpError, match=r"triangulation into .* failed: \[reconstruction.cc:302\] Check failed"):
+        triangulate_database(tmp_path / "database.db", SCENE / "images", tmp_path / "o", out / "model")
