@@ -158,16 +158,14 @@ def _auto_pairs(count: int) -> str:
     return "exhaustive" if count <= 30 else "retrieval:15"
 
 
-def _is_model(folder: Path) -> bool:
-    return any((folder / f"cameras.{ext}").is_file() for ext in ("bin", "txt"))
-
-
 def _reference_for(root: Path | None, name: str) -> Path | None:
     """The reference model of photo folder `name`: ROOT itself, ROOT/<name>/model or ROOT/<name>."""
-    if root is None or _is_model(root):
+    from ..reconstruction.mapping import is_model_folder
+
+    if root is None or is_model_folder(root):
         return root
     for candidate in (root / name / "model", root / name):
-        if _is_model(candidate):
+        if is_model_folder(candidate):
             return candidate
     from ..errors import ImpError
 
@@ -230,7 +228,9 @@ def sfm(photos: tuple[Path, ...], out_dir: Path, work_dir: Path | None, pairs: s
     names = [folder.resolve().name for folder in photos]
     if len(set(names)) != len(names):
         raise ImpError("two photo folders share a name; their caches would collide under --out")
-    if reference is not None and _is_model(reference) and len(photos) > 1:
+    from ..reconstruction.mapping import is_model_folder
+
+    if reference is not None and is_model_folder(reference) and len(photos) > 1:
         raise ImpError(f"--reference {reference} is one model; for several folders give a folder of models "
                        "(REFERENCE/<name>/model)")
     work_root = work_dir or out_dir / ".sfm"

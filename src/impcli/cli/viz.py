@@ -188,9 +188,10 @@ def _from_dict(cls: Any, data: dict[str, Any]) -> "MatchResult":
 def _top_view(model: Path, target: Path, quiet: bool) -> None:
     """A model's cameras and points from above (reconstruction.topview)."""
     from ..errors import ImpError
+    from ..reconstruction.mapping import is_model_folder
     from ..reconstruction.topview import write_top_view
 
-    if not (model / "images.bin").is_file() and not (model / "images.txt").is_file():
+    if not is_model_folder(model):
         raise ImpError(f"{model} is a folder but holds no COLMAP model (images.bin or images.txt)")
     check_output_path(str(target), "--out")
     write_top_view(model, target)

@@ -277,6 +277,11 @@ def _written(pycolmap: Any, model: Any, database: Path, out: Path, elapsed: floa
     )
 
 
+def is_model_folder(folder: str | os.PathLike[str]) -> bool:
+    """Does `folder` hold a COLMAP model (binary or text)? Reads no file and needs no pycolmap."""
+    return any((Path(folder) / f"images.{ext}").is_file() for ext in ("bin", "txt"))
+
+
 def read_model(model_dir: str | os.PathLike[str]) -> Any:
     """A COLMAP model folder (binary or text) as a pycolmap.Reconstruction, or one ImpError."""
     pycolmap = import_pycolmap()
