@@ -292,3 +292,45 @@ def test_a_failed_pycolmap_check_in_triangulation_is_one_error(run, tmp_path, mo
     monkeypatch.setattr(pycolmap, "triangulate_points", failing)
     with pytest.raises(ImpError, match=r"triangulation into .* failed: \[reconstruction.cc:302\] Check failed"):
         triangulate_database(tmp_path / "database.db", SCENE / "images", tmp_path / "o", out / "model")
+
+
+def test_a_reconstruction_matches_without_pose_guided_matching_unless_asked(run, monkeypatch, tmp_path):
+    from impcli.batch import MatchStore
+    from impcli.pipeline.options import MatcherOptions
+    from impcli.reconstruction.pipeline import reconstruction_matcher
+
+    out, _, _ = run
+    # The module's run gave keyword arguments: its matches were made with the reconstruction default.
+    assert MatchStore.open(out / "matches.h5").settings["pose_guided"] is False
+    assert reconstruction_matcher({**MATCHER, "pose_guided": True}).options.pose_guided is True
+    assert reconstruction_matcher(MatcherOptions(**MATCHER)).options.pose_guided is True  # options as given
+
+    seen = []
+
+    def fake_reconstruct(images, out_dir, matcher, **kwargs):
+        seen.append(matcher.options.pose_guided)
+        raise ImpError("stop here")
+
+    monkeypatch.setattr("impcli.reconstruction.reconstruct", fake_reconstruct)
+    base = ["reconstruct", str(SCENE / "images"), "--out", str(tmp_path / "o"), "--max-keypoints", "64", "-q"]
+    for extra in ([], ["--pose-guided"]):
+        result = CliRunner().invoke(cli, base + extra)
+        assert result.exit_code == 1 and "stop here" in result.output
+    assert seen == [False, True]
+
+
+def test_labelling_keeps_pose_guided_matching(monkeypatch, tmp_path):
+    # Training labels come from a reconstruction too, but keep pair matching's defaults (the
+    # caches built so far were made so): keyword arguments reach reconstruct as a Matcher.
+    from impcli.datasets.sfm import build_sfm_cache
+
+    seen = []
+
+    def fake_reconstruct(photos, work, matcher, **kwargs):
+        seen.append(matcher.options.pose_guided)
+        raise ImpError("stop here")
+
+    monkeypatch.setattr("impcli.reconstruction.reconstruct", fake_reconstruct)
+    with pytest.raises(ImpError, match="stop here"):
+        build_sfm_cache(SCENE / "images", tmp_path / "cache", tmp_path / "work", dict(MATCHER))
+    assert seen == [True]

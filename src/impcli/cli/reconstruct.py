@@ -11,6 +11,7 @@ from typing import Any
 
 import click
 
+from ..pipeline.options import RECONSTRUCTION_DEFAULTS
 from .cluster import cluster_engine, cluster_options, pop_cluster_options
 from .common import (EXIT_INTERRUPTED, fail, matcher_options, parse_intrinsics, pop_matcher_options, stdout_console,
                      user_errors)
@@ -35,6 +36,10 @@ Writes DIR/model (COLMAP binary), DIR/model-text, DIR/summary.json, DIR/topview.
 (cameras and points from above), DIR/pairs.txt, and the batch files DIR/features.h5,
 DIR/matches.h5 (hloc's layout) and DIR/database.db. Rerunning the same command reuses
 the features and matches already done.
+
+\b
+Pose-guided matching is off here (--pose-guided turns it on): the matches it adds
+are less precise, and bundle adjustment pays for them.
 
 \b
 --reference MODEL keeps the cameras of a COLMAP model of the same photos (poses and
@@ -62,7 +67,7 @@ nothing is mapped, so --camera, --K, --cameras and --mapper do not apply.
 @click.option("--mapper-threads", type=int, default=-1, show_default=True, help="Mapper threads (-1: all).")
 @click.option("--reference", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="A COLMAP model of these photos: triangulate into its cameras instead of mapping.")
-@matcher_options
+@matcher_options(defaults=RECONSTRUCTION_DEFAULTS)
 @cluster_options
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or summary; only errors.")
 @user_errors

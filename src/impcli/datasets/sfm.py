@@ -312,13 +312,16 @@ def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, mat
     import time
 
     from ..batch import FEATURES_FILE, FeatureStore
+    from ..batch.runner import as_matcher
     from ..reconstruction import MapperOptions, reconstruct
     from ..reconstruction.mapping import import_pycolmap
 
     pycolmap = import_pycolmap()
     photos, work = Path(photos), Path(work)
     start = time.perf_counter()
-    run = reconstruct(photos, work, matcher, pairs=pairs, mapper=mapper or MapperOptions(), progress=progress,
+    # The labels keep pair matching's defaults (pose-guided matching on), not a reconstruction's:
+    # the caches built so far were made that way, and a label needs 3 px, not bundle-adjustment precision.
+    run = reconstruct(photos, work, as_matcher(matcher), pairs=pairs, mapper=mapper or MapperOptions(), progress=progress,
                       reference=reference)
     reconstruct_s = time.perf_counter() - start
 

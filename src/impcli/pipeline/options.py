@@ -186,6 +186,14 @@ class MatcherOptions:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata.get("recorded", True)}
 
 
+#: Where a reconstruction's matcher differs from pair matching's (`imp reconstruct`, `imp eval --sfm`
+#: and `reconstruction.reconstruct` given keyword arguments). Pose-guided matching adds matches the
+#: network was less sure of, inside a band around the pair's own F: they pass the two-view inlier
+#: test but are less precise, and bundle adjustment pays for them (without it, on both Strecha dev
+#: scenes, relative-pose AUC@1 and camera centres improved for IMP and EIMP; README, Reconstruction).
+RECONSTRUCTION_DEFAULTS: dict[str, Any] = {"pose_guided": False}
+
+
 def _check_value(name: str, value: Any, meta: Any) -> None:
     """ImpError unless `value` fits the field's choices and range (None means 'default')."""
     if value is None:

@@ -20,7 +20,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,10 +30,14 @@ from ..batch import (FEATURES_FILE, MATCHES_FILE, BatchCounts, FeatureStore, Mat
 from ..batch.runner import MatcherLike, as_matcher
 from ..io.pairs import PairEntry
 from ..io.results import write_json_atomic
+from ..pipeline.options import RECONSTRUCTION_DEFAULTS
 from .cameras import CameraPrior, assign_cameras, camera_priors, shares_camera
 from .mapping import MapperOptions, MappingResult, import_pycolmap, map_database, read_model, triangulate_database
 from .pairs import Pair, PairsSpec, list_images, make_pairs, parse_pairs_spec
 from .topview import write_top_view
+
+if TYPE_CHECKING:
+    from ..pipeline.matcher import Matcher
 
 DATABASE_FILE, PAIRS_FILE, SUMMARY_FILE, TOP_VIEW_FILE = "database.db", "pairs.txt", "summary.json", "topview.png"
 
@@ -99,6 +103,14 @@ def _entries(pairs: list[Pair], priors: Mapping[str, CameraPrior]) -> list[PairE
     return entries
 
 
+def reconstruction_matcher(matcher: MatcherLike) -> "Matcher":
+    """The matcher of a reconstruction: a Matcher or MatcherOptions as given; keyword arguments
+    (or None) on top of `RECONSTRUCTION_DEFAULTS` (no pose-guided matching unless asked for)."""
+    if matcher is None or isinstance(matcher, Mapping):
+        return as_matcher({**RECONSTRUCTION_DEFAULTS, **(matcher or {})})
+    return as_matcher(matcher)
+
+
 def _same_K(a: np.ndarray | None, b: np.ndarray | None) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and np.allclose(a, b))
 
@@ -139,7 +151,8 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
                 engine: Any = None, reference: str | os.PathLike[str] | None = None) -> ReconstructionRun:
     """Reconstruct the images under `images` into OUT; see the module docstring for the stages.
 
-    `matcher` is a Matcher, MatcherOptions or keyword arguments for one (IMP or EIMP).
+    `matcher` is a Matcher, MatcherOptions or keyword arguments for one (IMP or EIMP); keyword
+    arguments start from `RECONSTRUCTION_DEFAULTS` (see :func:`reconstruction_matcher`).
     Images that fail to load or register are listed, not fatal; no model is an ImpError.
     `engine` runs stages 1 and 3: anything with the batch engine's `extract` and `match`
     (such as :class:`impcli.cluster.ClusterEngine`); None runs them in this process.
@@ -155,7 +168,7 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     names = list_images(folder)
     out.mkdir(parents=True, exist_ok=True)
     clock = _Clock()
-    matcher = as_matcher(matcher)
+    matcher = reconstruction_matcher(matcher)
     counts = BatchCounts()
 
     start = time.perf_counter()
@@ -225,4 +238,4 @@ def verified_inliers(matches: str | os.PathLike[str]) -> dict[Pair, int]:
 
 
 __all__ = ["CameraOptions", "DATABASE_FILE", "FEATURES_FILE", "MATCHES_FILE", "PAIRS_FILE", "SUMMARY_FILE", "TOP_VIEW_FILE",
-           "ReconstructionRun", "reconstruct", "verified_inliers"]
+           "ReconstructionRun", "reconstruct", "reconstruction_matcher", "verified_inliers"]
