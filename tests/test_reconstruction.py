@@ -237,10 +237,21 @@ def test_imp_viz_draws_a_model_from_above(run, tmp_path):
     assert result.exit_code == 1 and "holds no COLMAP model" in result.output
 
 
-def test_triangulation_into_a_reference_keeps_its_cameras(run, tmp_path):
+def test_triangulation_into_a_reference_keeps_its_cameras(run, tmp_path, monkeypatch):
     """Other keypoints (IMP, 384 per image) triangulated into the module's model: hloc's
     triangulation. Poses and intrinsics are the reference's, exactly; the points are new."""
+    import impcli.reconstruction.mapping as mapping
+    import impcli.reconstruction.pipeline as pipeline
+
     out, result, _ = run
+    original, reads = mapping.read_model, []
+
+    def counted(model_dir):
+        reads.append(model_dir)
+        return original(model_dir)
+
+    monkeypatch.setattr(pipeline, "read_model", counted)
+    monkeypatch.setattr(mapping, "read_model", counted)
     stages = Stages()
     matcher = {**MATCHER, "mode": "imp", "max_keypoints": 384}
     again = reconstruct(SCENE / "images", tmp_path, matcher, mapper=MapperOptions(threads=1), progress=stages,
@@ -255,6 +266,7 @@ def test_triangulation_into_a_reference_keeps_its_cameras(run, tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["reference"] == str(out / "model") and summary["cameras"] == 1
     assert stages.stages[-1] == ("mapping", 1)
+    assert reads == [out / "model"]  # the reference is read once
 
 
 def test_a_reference_of_other_photos_is_one_error(run, tmp_path):

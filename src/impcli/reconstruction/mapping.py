@@ -187,7 +187,7 @@ def map_database(database: str | os.PathLike[str], images: str | os.PathLike[str
 
 def triangulate_database(database: str | os.PathLike[str], images: str | os.PathLike[str],
                          out: str | os.PathLike[str], reference: str | os.PathLike[str],
-                         options: MapperOptions = MapperOptions()) -> MappingResult:
+                         options: MapperOptions = MapperOptions(), model: Any = None) -> MappingResult:
     """Known cameras: triangulate the database's matches into the poses and intrinsics of the
     COLMAP model in `reference` (hloc's triangulation), instead of mapping. Poses and intrinsics
     stay as they are; only 3D points are made, then refined.
@@ -195,13 +195,13 @@ def triangulate_database(database: str | os.PathLike[str], images: str | os.Path
     Every image of the reference must be in the database, at the reference camera's size (the
     same photos); the database's images are put on the reference's cameras (it is rewritten),
     and those the reference does not hold are `unregistered`. Writes and returns as
-    `map_database` does.
+    `map_database` does. `model`: the reference already read (`read_model(reference)`), if it was.
     """
     from .cameras import cameras_from_model  # cameras.py imports this module
 
     pycolmap = import_pycolmap()
     database, images, out = _checked_inputs(database, images, out)
-    model = read_model(reference)
+    model = read_model(reference) if model is None else model
     _check_reference(pycolmap, model, database, reference)
     cameras_from_model(database, model)
     work = _fresh(out / ".triangulation")

@@ -160,8 +160,8 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     points are triangulated into it instead of mapping, and `cameras` is not used.
     """
     import_pycolmap()  # before any matching: the last stage needs it
-    # A bad reference fails now, not after the matching.
-    reference_cameras = None if reference is None else len(read_model(reference).cameras)
+    # Read once; a bad reference fails now, not after the matching.
+    reference_model = None if reference is None else read_model(reference)
     progress = progress or NoProgress()
     spec = parse_pairs_spec(pairs) if isinstance(pairs, str) else pairs
     folder, out = Path(images), Path(out)
@@ -206,7 +206,8 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
     _one_step(progress, "database", DATABASE_FILE)
     database = out / DATABASE_FILE
     export_colmap(database, entries, features, matches)
-    written = assign_cameras(database, priors, shared)
+    # With a reference, triangulation puts the images on its cameras instead (cameras_from_model).
+    written = assign_cameras(database, priors, shared) if reference_model is None else len(reference_model.cameras)
     _done(progress)
     clock.stage("database", start)
 
@@ -216,8 +217,7 @@ def reconstruct(images: str | os.PathLike[str], out: str | os.PathLike[str], mat
         result = map_database(database, folder, out, MapperOptions(**{**mapper.__dict__, "refine_intrinsics": refine}))
     else:
         _one_step(progress, "mapping", f"triangulation into {reference}")
-        result = triangulate_database(database, folder, out, reference, mapper)
-        written = reference_cameras
+        result = triangulate_database(database, folder, out, reference, mapper, model=reference_model)
     _done(progress)
     clock.times["mapping"] = result.time_s
     # Images the export left out (every pair failed) are unregistered too.
