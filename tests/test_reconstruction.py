@@ -346,3 +346,24 @@ def test_labelling_keeps_pose_guided_matching(monkeypatch, tmp_path):
     with pytest.raises(ImpError, match="stop here"):
         build_sfm_cache(SCENE / "images", tmp_path / "cache", tmp_path / "work", dict(MATCHER))
     assert seen == [True]
+
+
+def test_a_photo_the_reference_lacks_is_listed_unregistered(run, tmp_path):
+    # Triangulation registers no new image: one the reference lacks keeps a camera of its own
+    # in the database (the export's) and is reported, not fatal.
+    import shutil
+
+    out, _, _ = run
+    images = tmp_path / "images"
+    shutil.copytree(SCENE / "images", images)
+    shutil.copy(images / "0003.jpg", images / "0003_copy.jpg")
+    again = reconstruct(images, tmp_path / "o", MATCHER, mapper=MapperOptions(threads=1), reference=out / "model")
+    assert again.mapping.registered == 5 and again.mapping.unregistered == ["0003_copy.jpg"]
+    db = pycolmap.Database.open(str(tmp_path / "o" / "database.db"))
+    try:
+        cameras = {image.name: image.camera_id for image in db.read_all_images()}
+    finally:
+        db.close()
+    reference = pycolmap.Reconstruction(str(out / "model"))
+    assert cameras["0003_copy.jpg"] not in reference.cameras
+    assert {cameras[image.name] for image in reference.images.values()} == set(reference.cameras)
