@@ -367,3 +367,16 @@ def test_a_photo_the_reference_lacks_is_listed_unregistered(run, tmp_path):
     reference = pycolmap.Reconstruction(str(out / "model"))
     assert cameras["0003_copy.jpg"] not in reference.cameras
     assert {cameras[image.name] for image in reference.images.values()} == set(reference.cameras)
+
+
+def test_the_sfm_noise_tool_reproduces_a_run_with_nothing_left_out(run, capsys):
+    import importlib.util
+
+    out, result, _ = run
+    spec = importlib.util.spec_from_file_location("sfm_noise", Path(__file__).parents[1] / "tools" / "sfm_noise.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    truth, _ = read_truth(SCENE)
+    expected = score_reconstruction(result.mapping.poses, truth)
+    assert tool.main([str(SCENE), str(out), "--drop", "0", "--draws", "1"]) == 0
+    assert f"AUC@1 {100 * expected.auc[0]:.2f} +- 0.00" in capsys.readouterr().out

@@ -189,8 +189,8 @@ class MatcherOptions:
 #: Where a reconstruction's matcher differs from pair matching's (`imp reconstruct`, `imp eval --sfm`
 #: and `reconstruction.reconstruct` given keyword arguments). Pose-guided matching adds matches the
 #: network was less sure of, inside a band around the pair's own F: they pass the two-view inlier
-#: test but are less precise, and bundle adjustment pays for them (without it, on both Strecha dev
-#: scenes, relative-pose AUC@1 and camera centres improved for IMP and EIMP; README, Reconstruction).
+#: test but are less precise, and bundle adjustment pays for them (measured on the Strecha dev
+#: scenes, with the noise of those scores: README, Reconstruction).
 RECONSTRUCTION_DEFAULTS: dict[str, Any] = {"pose_guided": False}
 
 
