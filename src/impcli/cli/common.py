@@ -14,7 +14,7 @@ import signal
 import sys
 from dataclasses import fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, Sequence, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, NoReturn, Sequence, TypeVar
 
 import click
 
@@ -183,7 +183,7 @@ def _field_base_types() -> dict[str, type]:
 
 
 def matcher_options(func: F | None = None, *, only: Sequence[str] | None = None,
-                    defaults: dict[str, Any] | None = None) -> Any:
+                    defaults: Mapping[str, Any] | None = None) -> Any:
     """Add MatcherOptions' fields to a command as options (keyword arguments named as the fields).
 
     `only` picks some fields (a command whose other settings come from elsewhere); `defaults`

@@ -10,7 +10,9 @@ This module imports no numpy, torch or OpenCV: `imp --help` reads it.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import MISSING, asdict, dataclass, field, fields
+from types import MappingProxyType
 from typing import Any, Sequence
 
 from ..errors import ImpError
@@ -191,7 +193,7 @@ class MatcherOptions:
 #: network was less sure of, inside a band around the pair's own F: they pass the two-view inlier
 #: test but are less precise, and bundle adjustment pays for them (measured on the Strecha dev
 #: scenes, with the noise of those scores: README, Reconstruction).
-RECONSTRUCTION_DEFAULTS: dict[str, Any] = {"pose_guided": False}
+RECONSTRUCTION_DEFAULTS: Mapping[str, Any] = MappingProxyType({"pose_guided": False})
 
 
 def _check_value(name: str, value: Any, meta: Any) -> None:
