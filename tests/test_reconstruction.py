@@ -369,14 +369,35 @@ def test_a_photo_the_reference_lacks_is_listed_unregistered(run, tmp_path):
     assert {cameras[image.name] for image in reference.images.values()} == set(reference.cameras)
 
 
-def test_the_sfm_noise_tool_reproduces_a_run_with_nothing_left_out(run, capsys):
+def _tool(name: str):
     import importlib.util
 
-    out, result, _ = run
-    spec = importlib.util.spec_from_file_location("sfm_noise", Path(__file__).parents[1] / "tools" / "sfm_noise.py")
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "tools" / f"{name}.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
+    return tool
+
+
+def test_the_sfm_noise_tool_reproduces_a_run_with_nothing_left_out(run, capsys):
+    out, result, _ = run
+    tool = _tool("sfm_noise")
     truth, _ = read_truth(SCENE)
     expected = score_reconstruction(result.mapping.poses, truth)
     assert tool.main([str(SCENE), str(out), "--drop", "0", "--draws", "1"]) == 0
     assert f"AUC@1 {100 * expected.auc[0]:.2f} +- 0.00" in capsys.readouterr().out
+
+
+def test_the_match_precision_tool_counts_every_verified_match(run, capsys):
+    import re
+
+    out, _, _ = run
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        verified = sum(len(g.inlier_matches) for g in db.read_two_view_geometries()[1])
+    finally:
+        db.close()
+    assert _tool("match_precision").main([str(SCENE), str(out / "database.db")]) == 0
+    line = capsys.readouterr().out
+    assert f"{verified:,} verified matches" in line
+    median = float(re.search(r"median ([0-9.]+) px", line).group(1))
+    assert 0 < median < 1  # matches of a good reconstruction lie close to the true epipolar lines
