@@ -28,7 +28,8 @@ from .common import matcher_options
               help="Also write summaries and per-pair records here.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.option("--sfm", is_flag=True, help="The folders are SfM scenes (images/, cameras.txt): reconstruct each "
-              "(methods imp, eimp, colmap; default all three) and score the cameras.")
+              "(methods imp, eimp, colmap; default all three; matched as imp reconstruct matches, without "
+              "pose-guided matching) and score the cameras.")
 @click.option("--sfm-out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="With --sfm: keep the models under this folder (scene/method); a rerun reuses its matches.")
 @click.option("--sfm-intrinsics", type=click.Choice(["known", "estimated"]), default="known", show_default=True,
