@@ -108,6 +108,31 @@ def test_rootsift_top_n_is_a_prefix_of_a_larger_budget(photo_sift: Features) -> 
     np.testing.assert_array_equal(fewer.keypoints, photo_sift.keypoints[:100])
 
 
+def _both_paths(extractor: RootSIFT, image) -> tuple[Features, Features]:
+    """`extract` (one scale space where it can) and the two-scale-space reference path."""
+    gray8 = np.clip(np.rint(image.gray * 255.0), 0, 255).astype(np.uint8)
+    return extractor.extract(image), extractor._features(image, *extractor._two_pyramids(gray8))
+
+
+@pytest.mark.parametrize("budget", [64, 500, 2048])
+def test_rootsift_in_one_scale_space_equals_the_two_pass_path(budget: int) -> None:
+    # The copy of a point kept among its orientation copies depends on their order: it must be detect's.
+    image = load_image(IMAGE0, resize=None)
+    fast, reference = _both_paths(RootSIFT(max_keypoints=budget), image)
+    assert len(fast) == min(budget, len(reference)) and len(fast) > 0
+    assert_same(fast, reference)
+
+
+def test_rootsift_falls_back_when_orientation_copies_fill_the_cut(monkeypatch) -> None:
+    import impcli.features.rootsift as rootsift
+
+    monkeypatch.setattr(rootsift, "DESCRIBE_MARGIN", 1.0)  # no room for copies above the cut
+    extractor, image = RootSIFT(max_keypoints=500), load_image(IMAGE0)
+    gray8 = np.clip(np.rint(image.gray * 255.0), 0, 255).astype(np.uint8)
+    assert extractor._one_pyramid(gray8) is None
+    assert_same(*_both_paths(extractor, image))
+
+
 def test_root_sift_descriptor_formula() -> None:
     sift = np.array([[4.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.0, 0.0], [9.0, 16.0, 0.0, 0.0]])
     root, valid = root_sift(sift)

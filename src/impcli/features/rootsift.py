@@ -6,11 +6,19 @@ original histograms with the Hellinger kernel, which matches better than plain S
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
 from ..io.images import LoadedImage
 from .base import Features, check_max_keypoints, rank_keypoints
+
+
+#: Candidates described in one pass, per keypoint asked for: room above the cut for the
+#: orientation copies SIFT makes of a point (14.5 % of the candidates on the dev images at
+#: 1024 px, at most 18.8 %).
+DESCRIBE_MARGIN = 1.5
 
 
 class RootSIFT:
@@ -47,12 +55,11 @@ class RootSIFT:
         other options are ignored."""
         return cls(max_keypoints=max_keypoints)
 
-    def _sift(self) -> cv2.SIFT:
-        # nfeatures=0: OpenCV's own cut keeps ties and duplicates; we rank ourselves.
+    def _sift(self, nfeatures: int = 0) -> cv2.SIFT:
         # Precise upscaling: the default 2x upsampling of the first octave shifts every
         # keypoint by +0.25 pixel (more after our resize), a bias that reaches the pose.
         return cv2.SIFT_create(
-            nfeatures=0,
+            nfeatures=nfeatures,
             nOctaveLayers=self.n_octave_layers,
             contrastThreshold=self.contrast_threshold,
             edgeThreshold=self.edge_threshold,
@@ -63,21 +70,55 @@ class RootSIFT:
     def extract(self, image: LoadedImage) -> Features:
         """Detect, keep the strongest distinct keypoints, describe them; coordinates in original pixels."""
         gray8 = np.clip(np.rint(image.gray * 255.0), 0, 255).astype(np.uint8)  # SIFT takes 8-bit only
+        found = self._one_pyramid(gray8) if self.max_keypoints is not None else None
+        if found is None:
+            found = self._two_pyramids(gray8)
+        return self._features(image, *found)
+
+    def _one_pyramid(self, gray8: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The strongest distinct keypoints and their SIFT descriptors from one scale space, or None.
+
+        OpenCV's own cut (`nfeatures`) keeps the strongest candidates, orientation copies and
+        ties included, and describes only those. It returns them reordered; put back in the
+        order `detect` gives (which decides the copy of a point `_strongest_per_location`
+        keeps), they give `_two_pyramids`' result exactly, wherever the cut holds
+        `max_keypoints` distinct points; None where it may not. One scale space instead of two:
+        1.1-1.5x faster on every dev set, the same keypoints and descriptors on all of them.
+        """
+        assert self.max_keypoints is not None
+        limit = math.ceil(DESCRIBE_MARGIN * self.max_keypoints)
         # A fresh detector per call: cheap, and safe when extractors are shared across threads.
+        detected, sift_descriptors = self._sift(limit).detectAndCompute(gray8, None)
+        if not detected or sift_descriptors is None:
+            return _nothing(self.descriptor_dim)
+        order = _detection_order(detected)
+        xy, response = _geometry([detected[i] for i in order])
+        sift_descriptors = sift_descriptors[order]
+        chosen = _strongest_per_location(xy, response)
+        if len(chosen) < self.max_keypoints and len(detected) >= limit:
+            return None  # copies filled the cut: points it left out may belong in the top
+        chosen = chosen[rank_keypoints(xy[chosen], response[chosen], self.max_keypoints)]
+        return xy[chosen], response[chosen], sift_descriptors[chosen]
+
+    def _two_pyramids(self, gray8: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Detect every candidate, then describe only the strongest distinct ones."""
+        # nfeatures=0: every candidate, ranked here.
         sift = self._sift()
         detected = sift.detect(gray8, None)
         if not detected:
-            return Features.empty(image.original_size, self.descriptor_dim)
-
+            return _nothing(self.descriptor_dim)
         xy, response = _geometry(detected)
         chosen = _strongest_per_location(xy, response)
         chosen = chosen[rank_keypoints(xy[chosen], response[chosen], self.max_keypoints)]
-        # Describing only the chosen points costs a fraction of describing all candidates.
         described, sift_descriptors = sift.compute(gray8, [detected[i] for i in chosen])
         if sift_descriptors is None or len(described) == 0:
-            return Features.empty(image.original_size, self.descriptor_dim)
-
+            return _nothing(self.descriptor_dim)
         xy, response = _geometry(described)
+        return xy, response, sift_descriptors
+
+    def _features(self, image: LoadedImage, xy: np.ndarray, response: np.ndarray,
+                  sift_descriptors: np.ndarray) -> Features:
+        """RootSIFT descriptors, strongest first, scores relative to the strongest; original pixels."""
         descriptors, valid = root_sift(sift_descriptors)
         xy, response, descriptors = xy[valid], response[valid], descriptors[valid]
         if len(xy) == 0:
@@ -120,3 +161,21 @@ def _strongest_per_location(xy: np.ndarray, response: np.ndarray) -> np.ndarray:
     # np.unique reports the first occurrence of each position, i.e. the strongest one.
     _, first = np.unique(xy[by_strength], axis=0, return_index=True)
     return by_strength[np.sort(first)]
+
+
+def _nothing(dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """No keypoints, in the (xy, response, descriptors) form of the detection passes."""
+    return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, dim), np.float32)
+
+
+def _detection_order(keypoints: "list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...]") -> np.ndarray:
+    """The order OpenCV's SIFT `detect` returns keypoints in (it sorts them to remove exact
+    duplicates): x, y ascending, then size descending, angle ascending, response and octave
+    descending."""
+    x = np.array([k.pt[0] for k in keypoints])
+    y = np.array([k.pt[1] for k in keypoints])
+    size = np.array([k.size for k in keypoints])
+    angle = np.array([k.angle for k in keypoints])
+    response = np.array([k.response for k in keypoints])
+    octave = np.array([k.octave for k in keypoints])
+    return np.lexsort((-octave, -response, angle, -size, y, x))
