@@ -91,9 +91,9 @@ class RootSIFT:
         detected, sift_descriptors = self._sift(limit).detectAndCompute(gray8, None)
         if not detected or sift_descriptors is None:
             return _nothing(self.descriptor_dim)
-        order = _detection_order(detected)
-        xy, response = _geometry([detected[i] for i in order])
-        sift_descriptors = sift_descriptors[order]
+        xy, response = _geometry(detected)
+        order = _detection_order(detected, xy, response)
+        xy, response, sift_descriptors = xy[order], response[order], sift_descriptors[order]
         chosen = _strongest_per_location(xy, response)
         if len(chosen) < self.max_keypoints and len(detected) >= limit:
             return None  # copies filled the cut: points it left out may belong in the top
@@ -168,14 +168,12 @@ def _nothing(dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, dim), np.float32)
 
 
-def _detection_order(keypoints: "list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...]") -> np.ndarray:
+def _detection_order(keypoints: "list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...]", xy: np.ndarray,
+                     response: np.ndarray) -> np.ndarray:
     """The order OpenCV's SIFT `detect` returns keypoints in (it sorts them to remove exact
     duplicates): x, y ascending, then size descending, angle ascending, response and octave
-    descending."""
-    x = np.array([k.pt[0] for k in keypoints])
-    y = np.array([k.pt[1] for k in keypoints])
+    descending. `xy` and `response` are the keypoints' own (`_geometry`)."""
     size = np.array([k.size for k in keypoints])
     angle = np.array([k.angle for k in keypoints])
-    response = np.array([k.response for k in keypoints])
     octave = np.array([k.octave for k in keypoints])
-    return np.lexsort((-octave, -response, angle, -size, y, x))
+    return np.lexsort((-octave, -response, angle, -size, xy[:, 1], xy[:, 0]))
