@@ -401,3 +401,24 @@ def test_the_match_precision_tool_counts_every_verified_match(run, capsys):
     assert f"{verified:,} verified matches" in line
     median = float(re.search(r"median ([0-9.]+) px", line).group(1))
     assert 0 < median < 1  # matches of a good reconstruction lie close to the true epipolar lines
+
+
+def test_the_sfm_agreement_tool_scores_models_against_the_truth_and_each_other(run, capsys):
+    import re
+
+    out, result, _ = run
+    truth, _ = read_truth(SCENE)
+    expected = score_reconstruction(result.mapping.poses, truth)
+    model = out / "model"
+    assert _tool("sfm_agreement").main([str(SCENE), str(model), str(model), "--ba-from-truth"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    against_truth = [line for line in lines if line.startswith(f"{model} against the truth")]
+    assert len(against_truth) == 2 and f"AUC@1 {100 * expected.auc[0]:.1f}," in against_truth[0]
+    # A model against itself: no error at all, and no centre error in borrowed units.
+    (itself,) = [line for line in lines if line.startswith(f"{model} against {model}")]
+    assert "AUC@1 100.0, mean pair error 0.0000 deg" in itself and "centre" not in itself
+    # Bundle adjustment started at the true cameras comes back to the mapped model: it is the
+    # least-squares optimum of its own tracks.
+    back = [line for line in lines if "adjusted from the truth, against the mapped model" in line]
+    assert len(back) == 2
+    assert all(float(re.search(r"mean pair error ([0-9.]+) deg", line).group(1)) < 0.01 for line in back)
