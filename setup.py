@@ -16,6 +16,8 @@ ROOT = Path(__file__).resolve().parent
 #: (source file in the repository, folder inside the package)
 BUNDLED = [
     ("weights/imp_rootsift.pt", "weights"),
+    ("weights/imp_aliked.pt", "weights"),
+    ("weights/MODEL_CARD_ALIKED.md", "weights"),
     ("weights/README.md", "weights"),
     ("weights/MODEL_CARD.md", "weights"),
     ("examples/herzjesu_0.jpg", "examples"),

@@ -487,3 +487,50 @@ def test_eval_baselines_extract_in_colour_when_asked(random_aliked: Path, herzje
         load_image(herzjesu[0], resize=256, colour=True))
     np.testing.assert_array_equal(colour.keypoints, reference.keypoints)
     assert not (len(grey) == len(colour) and np.allclose(grey.keypoints, colour.keypoints))
+
+
+def test_the_shipped_aliked_matcher_is_found_and_made_for_128_d_descriptors(monkeypatch: pytest.MonkeyPatch) -> None:
+    from impcli.models.imp import load_model
+    from impcli.pipeline.matcher import find_matcher_weights
+    from impcli.weights import weights_dir
+
+    monkeypatch.delenv("IMPCLI_MATCHER_WEIGHTS", raising=False)
+    path = find_matcher_weights("aliked")
+    assert path == (weights_dir() / "imp_aliked.pt").resolve()
+    blob = torch.load(path, weights_only=True)
+    model = load_model(path)
+    assert model.config.features == "aliked" and model.config.descriptor_dim == MODELS["aliked-n16"].dim == 128
+    assert model.config.to_dict() == blob["config"]
+    for name, tensor in blob["state_dict"].items():
+        assert torch.equal(model.state_dict()[name], tensor), name
+
+
+@needs_weights
+@pytest.mark.parametrize("mode", ["imp", "eimp"])
+def test_the_shipped_aliked_matcher_recovers_the_example_pose_with_fewer_outliers_than_mutual_nn(
+        mode: str, herzjesu, monkeypatch: pytest.MonkeyPatch) -> None:
+    """aliked-n16 with the bundled matcher on the 640 px example pair: the pose to a fraction of a
+    degree, and a larger share of inliers than mutual NN of the same features (measured: 242 of
+    260 matches against 239 of 288; an untrained network of the same shape, 248 of 396)."""
+    from impcli.evaluation.pairs import read_pairs
+    from impcli.geometry.pose import angle_error_rotation, angle_error_translation
+    from impcli.models.nearest_neighbor import mutual_nn
+    from impcli.pipeline.geometry import estimate_pose, ransac_threshold_px
+    from impcli.pipeline.matcher import Matcher
+    from impcli.pipeline.options import MatcherOptions
+
+    monkeypatch.delenv("IMPCLI_MATCHER_WEIGHTS", raising=False)
+    (gt,) = read_pairs(herzjesu[0].parent / "pairs_with_gt.txt").pairs
+    matcher = Matcher(features="aliked", mode=mode, max_keypoints=512, resize=None, threads=1)
+    f0, f1 = matcher.extract(herzjesu[0]), matcher.extract(herzjesu[1])
+    result = matcher.match_features(f0, f1, gt.K0, gt.K1)
+    assert angle_error_rotation(result.R, gt.T_0to1[:3, :3]) < 0.5
+    assert angle_error_translation(result.t, gt.T_0to1[:3, 3]) < 1.0
+
+    options = MatcherOptions()
+    nn, _ = mutual_nn(f0.descriptors, f1.descriptors)
+    plain = estimate_pose(f0.keypoints[nn[:, 0]], f1.keypoints[nn[:, 1]], f0.image_size, f1.image_size, gt.K0, gt.K1,
+                          ransac_threshold_px(f0.image_size, f1.image_size, options.ransac_threshold),
+                          options.ransac_confidence, refine=options.refine_pose).geometry
+    assert result.inliers.sum() >= plain.inliers.sum()
+    assert result.inliers.mean() > plain.inliers.sum() / len(nn) + 0.05

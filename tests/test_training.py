@@ -337,3 +337,59 @@ def test_validation_reports_compare_pair_by_pair(tiny_cache, random_weights, tmp
 def test_training_that_renders_pairs_asks_for_textures(tmp_path) -> None:
     result = _imp(["train", "--data", tmp_path / "train", "--out", tmp_path / "run", "--generate", "2"])
     assert result.exit_code == 1 and "--textures DIR" in result.stderr and result.stderr.count("\n") == 1
+
+
+def test_held_out_validation_scores_a_nearest_neighbour_baseline_on_the_caches_pairs(tiny_cache, random_weights,
+                                                                                    tmp_path) -> None:
+    """`--baseline mnn` scores plain mutual NN of the cache's own features, pair for pair the
+    pairs a weight file is scored on, so `imp compare` can set the two side by side."""
+    from impcli.datasets.cache import load_cache
+    from impcli.geometry.pose import angle_error_rotation, angle_error_translation
+    from impcli.models.nearest_neighbor import mutual_nn
+    from impcli.pipeline.geometry import estimate_pose, ransac_threshold_px
+    from impcli.pipeline.options import MatcherOptions
+    from impcli.training.validate import validate
+
+    val = str(tiny_cache / "val")
+    defaults = MatcherOptions()
+    report = validate(None, val, num_pairs=5, threads=1, baseline="mnn").sets[0]
+    (summary,) = report.summaries
+    assert summary.method == "mnn" and summary.num_pairs == 2 and summary.precision_per_block is None
+    # The same pose, computed here from the cache: mutual NN, the Matcher's estimator, the true K.
+    for pair, record in zip(load_cache(val), report.records):
+        matches, _ = mutual_nn(pair["descriptors0"], pair["descriptors1"])
+        size0, size1 = tuple(pair["image_size0"]), tuple(pair["image_size1"])
+        threshold = ransac_threshold_px(size0, size1, defaults.ransac_threshold)
+        estimate = estimate_pose(pair["keypoints0"][matches[:, 0]], pair["keypoints1"][matches[:, 1]], size0, size1,
+                                 pair["K0"], pair["K1"], threshold, defaults.ransac_confidence,
+                                 refine=defaults.refine_pose).geometry
+        expected = max(angle_error_rotation(estimate.R, pair["R"]), angle_error_translation(estimate.t, pair["t"]))
+        assert record.method == "mnn" and record.num_matches == len(matches)
+        assert record.error == pytest.approx(expected, abs=1e-6)
+
+    # The ratio test is another method with its own matches.
+    ratio = validate(None, val, num_pairs=5, threads=1, baseline="nnrt:ratio=0.7").sets[0].summaries[0]
+    assert ratio.method == "nnrt:ratio=0.7" and ratio.matching_score != summary.matching_score
+
+    # The command line: a report beside a weight file's, compared pair by pair.
+    learned, plain = tmp_path / "imp.json", tmp_path / "mnn.json"
+    assert _imp(["validate", random_weights, "--val", val, "--no-blocks", "--threads", "1", "--json", learned]).exit_code == 0
+    result = _imp(["validate", "--baseline", "mnn", "--val", val, "--threads", "1", "--json", plain])
+    assert result.exit_code == 0 and "mnn" in result.stdout and "per block" not in result.stdout
+    result = _imp(["compare", learned, plain, "--methods", "imp,mnn"])
+    assert result.exit_code == 0 and "2 pairs" in result.stdout
+
+
+def test_held_out_validation_wants_weights_or_a_baseline(tiny_cache, random_weights) -> None:
+    val = str(tiny_cache / "val")
+    cases = [
+        (["--val", val], "give matcher weights or --baseline"),
+        ([str(random_weights), "--val", val, "--baseline", "mnn"], "give matcher weights or --baseline"),
+        (["--val", val, "--baseline", "eimp"], "--baseline takes mnn or nnrt"),
+        (["--val", val, "--baseline", "nnrt:colour=red"], "unknown option(s) colour"),
+        (["--val", val, "--baseline", "mnn", "--option", "mode=eimp"], "unknown matcher option(s): mode"),
+    ]
+    for argv, message in cases:
+        result = _imp(["validate", *argv])
+        assert result.exit_code == 1, argv
+        assert result.stdout == "" and result.stderr.count("\n") == 1 and message in result.stderr, result.stderr

@@ -1,4 +1,5 @@
-"""`imp validate WEIGHTS --val CACHE`: held-out accuracy of trained weights on a synthetic cache."""
+"""`imp validate WEIGHTS --val CACHE`: held-out accuracy of trained weights (or of a nearest-neighbour
+baseline, `--baseline mnn`) on a cache."""
 
 from __future__ import annotations
 
@@ -22,9 +23,12 @@ def _option(text: str) -> tuple[str, object]:
 
 
 @click.command("validate")
-@click.argument("weights", type=click.Path(dir_okay=False))
+@click.argument("weights", type=click.Path(dir_okay=False), required=False)
 @click.option("--val", "val_dir", required=True, type=click.Path(file_okay=False),
-              help="Validation cache folder (imp data synthetic).")
+              help="Validation cache folder (imp data synthetic, scenes or sfm).")
+@click.option("--baseline", default=None, metavar="METHOD",
+              help="Score a nearest-neighbour baseline instead of weights: mnn, nnrt or nnrt:ratio=0.9 "
+                   "(the cache's features, the Matcher's robust estimator).")
 @click.option("--pairs", "num_pairs", type=int, default=200, show_default=True, help="Pairs scored (the first ones).")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads for torch.")
 @click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
@@ -34,16 +38,19 @@ def _option(text: str) -> tuple[str, object]:
               help="Also write the report (imp eval's format, every pair's error) here.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
-def validate_command(weights: str, val_dir: str, num_pairs: int, threads: int | None, options: tuple[str, ...],
-                     no_blocks: bool, json_path: str | None, quiet: bool) -> None:
+def validate_command(weights: str | None, val_dir: str, baseline: str | None, num_pairs: int, threads: int | None,
+                     options: tuple[str, ...], no_blocks: bool, json_path: str | None, quiet: bool) -> None:
     """Score matcher WEIGHTS on the first pairs of a held-out cache: pose AUC at 5/10/20 degrees
     with the true intrinsics and, per block, precision and recall of the matches against the
-    depth ground truth.
+    depth ground truth. With --baseline instead of WEIGHTS: the same pose scores for plain
+    nearest-neighbour matching of the same features.
 
     \b
     Example:
       imp validate runs/ft/model.pt --val cache/val --pairs 200 --json val_ft.json
       imp compare val_ft.json val_base.json      (two weight files, pair by pair)
+      imp validate --baseline mnn --val cache/val --pairs 200 --json val_mnn.json
+      imp compare val_ft.json val_mnn.json --methods imp,mnn
     """
     from ..evaluation.report import print_report, write_json
     from ..training.validate import validate
@@ -51,7 +58,7 @@ def validate_command(weights: str, val_dir: str, num_pairs: int, threads: int | 
     matcher_options = dict(_option(o) for o in options)
     with progress_bar("validating", quiet) as update:
         report = validate(weights, val_dir, num_pairs, threads, blocks=not no_blocks, progress=update,
-                          **matcher_options)
+                          baseline=baseline, **matcher_options)
     if json_path:
         write_json(report, json_path)
     # As imp eval: piped output (logs, CI) would otherwise be cut at 80 columns.

@@ -27,6 +27,8 @@ from .result import MatchResult
 
 ImageInput = Union[str, os.PathLike, np.ndarray]
 MATCHER_WEIGHTS_ENV = "IMPCLI_MATCHER_WEIGHTS"
+#: Feature types whose matcher weights ship in weights/ (model cards beside them).
+SHIPPED_MATCHERS = ("rootsift", "aliked")
 
 
 def find_matcher_weights(features: str, explicit: str | os.PathLike | None = None) -> Path:
@@ -35,7 +37,7 @@ def find_matcher_weights(features: str, explicit: str | os.PathLike | None = Non
         return resolve_weights(f"imp_{features}.pt", explicit=explicit, env_var=MATCHER_WEIGHTS_ENV)
     except ImpError as exc:
         hint = ""
-        if features != "rootsift":
+        if features not in SHIPPED_MATCHERS:
             hint = (
                 f" No {features} matcher weights are shipped; train them with "
                 f"`imp train --features {features}` (SuperPoint needs your own superpoint_v1.pth)."
