@@ -534,3 +534,33 @@ def test_the_shipped_aliked_matcher_recovers_the_example_pose_with_fewer_outlier
                           options.ransac_confidence, refine=options.refine_pose).geometry
     assert result.inliers.sum() >= plain.inliers.sum()
     assert result.inliers.mean() > plain.inliers.sum() / len(nn) + 0.05
+
+
+def test_the_detection_threshold_option_reaches_the_extractor_and_the_feature_store(random_aliked: Path,
+                                                                                    herzjesu) -> None:
+    """`--detection-threshold`: None keeps the reference's 0.2, 0 keeps the strongest N local
+    maxima however weak, and a feature store records it (so a rerun with another value is refused)."""
+    from impcli.batch.runner import feature_settings
+    from impcli.models.imp import IMP, IMPConfig
+    from impcli.pipeline.matcher import Matcher
+    from impcli.pipeline.options import MatcherOptions
+
+    torch.set_num_threads(1)
+    image = load_image(herzjesu[0], resize=256)
+    default = get_extractor("aliked", max_keypoints=800, weights=random_aliked)
+    strict = get_extractor("aliked", max_keypoints=800, weights=random_aliked, detection_threshold=0.5)
+    top_k = get_extractor("aliked", max_keypoints=800, weights=random_aliked, detection_threshold=0.0)
+    assert default.detection_threshold == 0.2
+    assert len(top_k.extract(image)) == 800 > len(strict.extract(image))
+
+    model = IMP(IMPConfig(features="aliked", descriptor_dim=64, num_blocks=1))
+    given = Matcher(features="aliked", feature_weights=random_aliked, model=model, detection_threshold=0.0)
+    assert given.extractor.detection_threshold == 0.0
+    assert feature_settings(given)["detection_threshold"] == 0.0
+    plain = Matcher(features="aliked", feature_weights=random_aliked, model=model)
+    assert "detection_threshold" not in feature_settings(plain)  # stores made before the option still resume
+    # RootSIFT ranks by response and ignores it, so its stores do not record it either.
+    rootsift = Matcher(model=IMP(IMPConfig(num_blocks=1)), detection_threshold=0.5)
+    assert "detection_threshold" not in feature_settings(rootsift)
+    with pytest.raises(ImpError, match="detection_threshold"):
+        MatcherOptions(detection_threshold=-0.1)

@@ -406,6 +406,8 @@ def test_registry_builds_superpoint_from_weights(weights_file: Path) -> None:
     assert isinstance(extractor, SuperPoint)
     assert extractor.name == "superpoint" and extractor.descriptor_dim == 256
     assert extractor.max_keypoints == 50
+    assert extractor.detection_threshold == 0.005  # the published value unless asked
+    assert get_extractor("superpoint", weights=str(weights_file), detection_threshold=0.02).detection_threshold == 0.02
 
 
 def test_unknown_extractor_lists_the_known_ones() -> None:

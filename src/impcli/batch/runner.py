@@ -131,9 +131,11 @@ def feature_settings(matcher: "Matcher") -> dict[str, Any]:
     o = matcher.options
     settings = {"features": o.features, "max_keypoints": o.max_keypoints, "resize": o.resize,
                 "feature_weights": o.feature_weights}
-    # Recorded only when on, so that stores made before the option existed still resume.
+    # Recorded only when on (given), so that stores made before the options existed still resume.
     if _reads_colour(matcher):
         settings["colour"] = True
+    if o.detection_threshold is not None and o.features != "rootsift":
+        settings["detection_threshold"] = o.detection_threshold
     return settings
 
 

@@ -22,7 +22,8 @@ from .common import matcher_options
     help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test); options after "
     "colons, e.g. imp:early_stop=false or nnrt:ratio=0.9.",
 )
-@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights", "feature_weights", "colour"),
+@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights", "feature_weights", "colour",
+                       "detection_threshold"),
                  defaults={"device": "cpu"})
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write summaries and per-pair records here.")
@@ -46,6 +47,7 @@ def eval_command(
     weights: str | None,
     feature_weights: str | None,
     colour: bool,
+    detection_threshold: float | None,
     json_path: Path | None,
     quiet: bool,
     sfm: bool,
@@ -70,7 +72,8 @@ def eval_command(
 
         default_methods = ctx.get_parameter_source("methods") == click.core.ParameterSource.DEFAULT
         matcher = dict(features=features, max_keypoints=max_keypoints, resize=resize or None, device=device,
-                       weights=weights, feature_weights=feature_weights, colour=colour)
+                       weights=weights, feature_weights=feature_weights, colour=colour,
+                       detection_threshold=detection_threshold)
         run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, sfm_intrinsics, json_path,
                 console, quiet)
         return
@@ -80,6 +83,8 @@ def eval_command(
         options["feature_weights"] = feature_weights
     if colour:
         options["colour"] = True
+    if detection_threshold is not None:
+        options["detection_threshold"] = detection_threshold
     try:
         report = _run(evaluate, list(set_dirs), options, console, quiet)
         if json_path is not None:

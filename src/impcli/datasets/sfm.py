@@ -340,6 +340,8 @@ def build_sfm_cache(photos: str | Path, cache: str | Path, work: str | Path, mat
             "match_px": match_px, "unmatched_px": unmatched_px}
     if settings.get("colour"):
         spec["colour"] = True
+    if settings.get("detection_threshold") is not None:
+        spec["detection_threshold"] = settings["detection_threshold"]
     if reference is not None:
         spec["reference"] = str(reference)
     write_sfm_cache(cache, records, spec)

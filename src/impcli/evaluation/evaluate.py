@@ -137,7 +137,8 @@ def evaluate(
     check_matcher_options(matcher_options)
     runners = build_methods(specs, features, max_keypoints, resize, device, weights, model, matcher_options)
     extract = feature_extractor(runners, features, max_keypoints, resize, device,
-                                matcher_options.get("feature_weights"), bool(matcher_options.get("colour", False)))
+                                matcher_options.get("feature_weights"), bool(matcher_options.get("colour", False)),
+                                matcher_options.get("detection_threshold"))
     sets = [evaluate_set(d, runners, extract, progress) for d in dirs]
     settings = {
         "impcli": __version__,

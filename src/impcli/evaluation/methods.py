@@ -210,7 +210,7 @@ def build_methods(
 
 def feature_extractor(
     methods: Sequence[Method], features: str, max_keypoints: int, resize: int | None, device: str,
-    feature_weights: PathLike | None = None, colour: bool = False,
+    feature_weights: PathLike | None = None, colour: bool = False, detection_threshold: float | None = None,
 ) -> Callable[[Path], Features]:
     """The extraction every method shares: a Matcher's own when there is one.
 
@@ -221,5 +221,5 @@ def feature_extractor(
         if isinstance(method, LearnedMethod):
             return method.matcher.extract
     extractor = get_extractor(features, max_keypoints=max_keypoints, device=str(resolve_device(device)),
-                              weights=feature_weights, colour=colour)
+                              weights=feature_weights, colour=colour, detection_threshold=detection_threshold)
     return lambda path: extractor.extract(load_image(path, resize=resize, colour=wants_colour(extractor)))

@@ -33,14 +33,16 @@ def get_extractor(
     device: str = "cpu",
     weights: str | os.PathLike[str] | None = None,
     colour: bool = False,
+    detection_threshold: float | None = None,
 ) -> Extractor:
     """Build the extractor called `name` (case-insensitive); ImpError for an unknown name.
 
     `weights` is the weight file of learned extractors; types without weights ignore it,
-    as CPU-only types ignore `device` and grey-only types (RootSIFT, SuperPoint) `colour`.
+    as CPU-only types ignore `device`, grey-only types (RootSIFT, SuperPoint) `colour`, and
+    RootSIFT `detection_threshold` (None: the extractor's own default).
     """
     return extractor_class(name).from_options(max_keypoints=max_keypoints, device=device, weights=weights,
-                                              colour=colour)
+                                              colour=colour, detection_threshold=detection_threshold)
 
 
 def reads_colour(name: str) -> bool:

@@ -429,10 +429,12 @@ class ALIKED:
 
     @classmethod
     def from_options(
-        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False
+        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False,
+        detection_threshold: float | None = None,
     ) -> "ALIKED":
-        """Registry constructor."""
-        return cls.from_weights(weights, max_keypoints=max_keypoints, device=device, colour=colour)
+        """Registry constructor; a `detection_threshold` of None keeps the reference's 0.2."""
+        threshold = {} if detection_threshold is None else {"detection_threshold": detection_threshold}
+        return cls.from_weights(weights, max_keypoints=max_keypoints, device=device, colour=colour, **threshold)
 
     def _network_input(self, image: LoadedImage) -> torch.Tensor:
         """(1, 3, h, w): the colour image when there is one and colour is on, else grey x 3."""

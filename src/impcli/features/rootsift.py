@@ -50,9 +50,9 @@ class RootSIFT:
 
     @classmethod
     def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None,
-                     colour: bool = False) -> "RootSIFT":
-        """Registry constructor; SIFT runs on the CPU on grey images and has no weights, so the
-        other options are ignored."""
+                     colour: bool = False, detection_threshold: float | None = None) -> "RootSIFT":
+        """Registry constructor; SIFT runs on the CPU on grey images, has no weights and ranks by
+        response, so the other options are ignored."""
         return cls(max_keypoints=max_keypoints)
 
     def _sift(self, nfeatures: int = 0) -> cv2.SIFT:

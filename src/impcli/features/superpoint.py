@@ -190,10 +190,13 @@ class SuperPoint:
 
     @classmethod
     def from_options(
-        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False
+        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False,
+        detection_threshold: float | None = None,
     ) -> "SuperPoint":
-        """Registry constructor; SuperPoint reads grey images only, so `colour` is ignored."""
-        return cls.from_weights(weights, max_keypoints=max_keypoints, device=device)
+        """Registry constructor; SuperPoint reads grey images only, so `colour` is ignored, and a
+        `detection_threshold` of None keeps the published 0.005."""
+        threshold = {} if detection_threshold is None else {"detection_threshold": detection_threshold}
+        return cls.from_weights(weights, max_keypoints=max_keypoints, device=device, **threshold)
 
     def extract(self, image: LoadedImage) -> Features:
         """Detect with NMS, drop border points, keep the top N, sample descriptors."""

@@ -92,7 +92,8 @@ class Matcher:
                 f"the matcher weights are for {model.config.features!r} features, not {o.features!r}"
             )
         self.extractor = get_extractor(o.features, max_keypoints=o.max_keypoints, device=str(self.device),
-                                       weights=o.feature_weights, colour=o.colour)
+                                       weights=o.feature_weights, colour=o.colour,
+                                       detection_threshold=o.detection_threshold)
         if self.extractor.descriptor_dim != model.config.descriptor_dim:
             raise ImpError("the matcher weights do not fit the descriptor size of the features")
 

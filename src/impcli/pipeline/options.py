@@ -106,6 +106,12 @@ class MatcherOptions:
     # NN gained on rgbd and homography and lost 0.1-0.3 on strecha and kitti (README, Accuracy).
     colour: bool = option(False, "ALIKED: colour images enter the network in colour, as it was trained (default: "
                                  "grey, three equal channels). RootSIFT and SuperPoint read grey only.")
+    # None keeps each detector's published value. On the indoor rgbd pairs ALIKED's 0.2 leaves
+    # about 500 keypoints of 2048, and 0 lifted ALIKED + mutual NN there from 57.2 to 86.0 AUC@10
+    # (README, With ALIKED features); the shipped ALIKED matcher was trained at 0.2.
+    detection_threshold: float | None = option(
+        None, "ALIKED and SuperPoint: keypoint score threshold (default: their authors', 0.2 and 0.005); 0 keeps "
+              "the strongest --max-keypoints local maxima however weak. RootSIFT ignores it.", minimum=0.0)
     num_blocks: int | None = option(None, "Run at most this many network blocks T (default: all).", minimum=1)
     match_threshold: float | None = option(
         None, "Minimum match probability theta_m (default: the model's, 0.2).", minimum=0.0, maximum=1.0)
