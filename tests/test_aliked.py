@@ -564,3 +564,33 @@ def test_the_detection_threshold_option_reaches_the_extractor_and_the_feature_st
     assert "detection_threshold" not in feature_settings(rootsift)
     with pytest.raises(ImpError, match="detection_threshold"):
         MatcherOptions(detection_threshold=-0.1)
+
+
+def test_training_caches_take_and_record_the_detection_threshold(random_aliked: Path, texture_dir: Path,
+                                                                tmp_path: Path) -> None:
+    """`imp data synthetic --detection-threshold`: the cache's extractor uses it, cache.json records it,
+    and a build into the same folder without it is refused (shards of two thresholds never mix)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from impcli.cli.main import cli
+    from impcli.datasets.cache import build_cache, load_cache
+
+    torch.set_num_threads(1)
+    common = ["data", "synthetic", "--num", "1", "--start", "3", "--features", "aliked", "--feature-weights",
+              str(random_aliked), "--textures", str(texture_dir), "--width", "320", "--height", "240",
+              "--max-keypoints", "5000", "--quiet"]
+    strict, top_k = tmp_path / "strict", tmp_path / "top_k"
+    # A random network saturates on rendered images: most maxima score 1, so 0.9 still drops many.
+    for folder, value in ((strict, "0.9"), (top_k, "0")):
+        result = CliRunner().invoke(cli, [*common[:2], str(folder), *common[2:], "--detection-threshold", value])
+        assert result.exit_code == 0, result.output
+    assert json.loads((top_k / "cache.json").read_text())["detection_threshold"] == 0.0
+    assert len(load_cache(top_k)[0]["keypoints0"]) > len(load_cache(strict)[0]["keypoints0"]) > 0
+    again = CliRunner().invoke(cli, [*common[:2], str(top_k), *common[2:]])
+    assert again.exit_code == 1 and "detection_threshold" in again.output
+    # RootSIFT ignores the threshold, so its caches do not record it.
+    build_cache(tmp_path / "sift", 3, 1, max_keypoints=64, texture_dir=texture_dir, size=(320, 240), progress=False,
+                detection_threshold=0.0)
+    assert "detection_threshold" not in json.loads((tmp_path / "sift" / "cache.json").read_text())

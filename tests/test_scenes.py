@@ -52,6 +52,11 @@ def test_scene_folder_gives_the_pose_and_the_ground_truth_of_the_synthetic_cache
     for key in ("keypoints0", "keypoints1", "matches", "unmatched0", "unmatched1", "K0", "K1"):
         assert np.array_equal(real[key], synthetic[key]), key
 
+    # RootSIFT ignores a detection threshold: the same features, and none recorded in the cache.
+    build_scene_cache(tmp_path / "sift", pairs, max_keypoints=256, resize=None, progress=False, detection_threshold=0.0)
+    assert np.array_equal(load_cache(tmp_path / "sift")[0]["keypoints0"], real["keypoints0"])
+    assert "detection_threshold" not in (tmp_path / "sift" / "cache.json").read_text()
+
 
 def test_depth_of_another_size_is_resized_and_bad_depth_is_an_error(tmp_path):
     depth = np.arange(12, dtype=np.float32).reshape(3, 4) + 1

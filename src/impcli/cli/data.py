@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from ..features import EXTRACTORS
+from ..pipeline.options import MatcherOptions
 from .common import matcher_options, stderr_console, user_errors
 from .progress import progress_bar
 
@@ -17,6 +18,8 @@ MAX_ROTATION_DEG = 45.0
 GAZE_OFFSET = 0.08
 COLOUR_HELP = ("ALIKED: extract from the colour images (default: grey, three equal channels); recorded in the "
                "cache. RootSIFT and SuperPoint read grey only.")
+#: The matching commands' help (one source: MatcherOptions), and where the value goes here.
+THRESHOLD_HELP = MatcherOptions.__dataclass_fields__["detection_threshold"].metadata["help"] + " Recorded in the cache."
 
 
 def texture_options(func):
@@ -84,12 +87,14 @@ def data() -> None:
 @click.option("--repeated", type=click.FloatRange(0.0, 1.0), default=0.0, show_default=True,
               help="Probability that a surface carries a repeated pattern (facade windows, tiles).")
 @click.option("--colour", is_flag=True, help=COLOUR_HELP)
+@click.option("--detection-threshold", type=click.FloatRange(min=0.0), default=None, help=THRESHOLD_HELP)
 @click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
 def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, features: str,
               feature_weights: str | None, textures: str | None,
               procedural: bool, shard_size: int, width: int, height: int, baseline: tuple[float, float],
-              max_rotation: float, gaze_offset: float, repeated: float, colour: bool, quiet: bool) -> None:
+              max_rotation: float, gaze_offset: float, repeated: float, colour: bool,
+              detection_threshold: float | None, quiet: bool) -> None:
     """Render NUM synthetic pairs (seeds START on) into the cache folder OUT.
 
     A rerun resumes: shards that exist are kept. The same seeds and textures give the same
@@ -109,7 +114,8 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
             paths = build_cache(out, start, num, workers=workers, max_keypoints=max_keypoints, texture_dir=folder,
                                 shard_size=shard_size, progress=_log_lines(quiet), size=(width, height), cameras=cameras,
                                 repeated=repeated, on_progress=update, extractor=features,
-                                extractor_weights=feature_weights, colour=colour)
+                                extractor_weights=feature_weights, colour=colour,
+                                detection_threshold=detection_threshold)
         except ValueError as exc:  # a folder built with other settings
             raise ImpError(str(exc)) from None
     click.echo(f"{len(paths)} shards in {out}", err=True)
@@ -130,10 +136,12 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
 @click.option("--resize", type=click.IntRange(min=0), default=640, show_default=True,
               help="Long side for extraction, in pixels; 0 keeps the full size.")
 @click.option("--colour", is_flag=True, help=COLOUR_HELP)
+@click.option("--detection-threshold", type=click.FloatRange(min=0.0), default=None, help=THRESHOLD_HELP)
 @click.option("--quiet", is_flag=True, help="No progress bar (or lines, where stderr is not a terminal).")
 @user_errors
 def scenes(source: str, out: str, root: str | None, min_overlap: float, max_overlap: float, features: str,
-           feature_weights: str | None, max_keypoints: int, resize: int, colour: bool, quiet: bool) -> None:
+           feature_weights: str | None, max_keypoints: int, resize: int, colour: bool,
+           detection_threshold: float | None, quiet: bool) -> None:
     """Build a training cache from real images with depth and poses: a scene folder, or a
     MegaDepth scene_info .npz (module impcli.datasets.scenes describes both layouts)."""
     from ..errors import ImpError
@@ -149,7 +157,7 @@ def scenes(source: str, out: str, root: str | None, min_overlap: float, max_over
     with progress_bar(f"building {Path(out).name}", quiet) as update:
         paths = build_scene_cache(out, pairs, features, max_keypoints, resize or None,
                                   feature_weights=feature_weights, progress=_log_lines(quiet), on_progress=update,
-                                  colour=colour)
+                                  colour=colour, detection_threshold=detection_threshold)
     click.echo(f"{len(paths)} shards in {out}", err=True)
 
 

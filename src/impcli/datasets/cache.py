@@ -64,6 +64,7 @@ class CacheSpec:
     cameras: CameraRange = CameraRange()
     repeated: float = 0.0  # probability of a repeated-pattern surface (TextureBank.repeated)
     colour: bool = False  # colour input for extractors that read it (ALIKED)
+    detection_threshold: float | None = None  # ALIKED / SuperPoint; None: the extractor's own
 
     def to_json(self) -> dict:
         d = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
@@ -79,6 +80,8 @@ class CacheSpec:
             d["repeated"] = self.repeated
         if self.colour:
             d["colour"] = True
+        if self.detection_threshold is not None:
+            d["detection_threshold"] = self.detection_threshold
         return d
 
 
@@ -151,7 +154,7 @@ def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpe
     t0 = time.perf_counter()
     bank = TextureBank(spec.texture_dir, repeated=spec.repeated)
     extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights,
-                              colour=spec.colour)
+                              colour=spec.colour, detection_threshold=spec.detection_threshold)
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
     records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
@@ -206,14 +209,16 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
                 size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
                 extractor_weights: str | Path | None = None, cameras: CameraRange = CameraRange(),
                 repeated: float = 0.0, on_progress: Callable[[int, int], None] | None = None,
-                colour: bool = False) -> list[Path]:
+                colour: bool = False, detection_threshold: float | None = None) -> list[Path]:
     """Build the shards for seeds ``start_seed .. start_seed + num_pairs - 1``; returns their paths.
 
     ``cameras`` sets the baselines and rotations of the pairs (a wide-baseline set, say);
     ``repeated`` the probability that a surface carries a repeated pattern (facades, tiles);
     ``texture_dir`` a folder of photographs, or None for procedural textures only; ``colour``
     gives extractors that read colour (ALIKED) the rendered colour images (recorded in
-    cache.json only when on, and only for such an extractor).
+    cache.json only when on, and only for such an extractor); ``detection_threshold`` is the
+    learned detectors' keypoint threshold (None: theirs; recorded only when given, and not for
+    RootSIFT, which ignores it).
 
     Each shard is a fixed range of seeds, so the cache is identical whatever ``workers`` is,
     and an interrupted build resumes where it stopped (existing shards are skipped).
@@ -229,7 +234,8 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     tex = str(Path(texture_dir).resolve()) if texture_dir is not None else None
     spec = CacheSpec(tex, int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
-                     cameras=cameras, repeated=repeated, colour=bool(colour) and reads_colour(extractor))
+                     cameras=cameras, repeated=repeated, colour=bool(colour) and reads_colour(extractor),
+                     detection_threshold=None if extractor == "rootsift" else detection_threshold)
     check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]

@@ -190,7 +190,8 @@ def pair_record(pair: ScenePair, index: int, extractor, resize: int | None) -> d
 def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str = "rootsift",
                       max_keypoints: int = 1024, resize: int | None = 640, shard_size: int = 200,
                       feature_weights: PathLike | None = None, progress: bool = True,
-                      on_progress: Callable[[int, int], None] | None = None, colour: bool = False) -> list[Path]:
+                      on_progress: Callable[[int, int], None] | None = None, colour: bool = False,
+                      detection_threshold: float | None = None) -> list[Path]:
     """Write training shards for real pairs; shards that exist are kept (the build resumes).
 
     ``on_progress(pairs done, pairs)`` is called after each shard (a progress bar).
@@ -207,11 +208,14 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
             "version": CACHE_VERSION}
     if colour:  # recorded only when on, so that caches made before the option still match
         spec["colour"] = True
+    if detection_threshold is not None and features != "rootsift":  # likewise
+        spec["detection_threshold"] = detection_threshold
     try:
         check_spec(out, spec)
     except ValueError as exc:
         raise ImpError(str(exc)) from None
-    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights, colour=colour)
+    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights, colour=colour,
+                              detection_threshold=detection_threshold)
     paths, t0 = [], time.perf_counter()
     for first in range(0, len(pairs), shard_size):
         count = min(shard_size, len(pairs) - first)
