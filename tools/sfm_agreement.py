@@ -77,19 +77,18 @@ def main(argv: list[str] | None = None) -> int:
     from impcli.reconstruction.mapping import model_poses
 
     truth, _ = read_truth(args.scene)
-    names = {model: str(model) for model in args.models}
     poses = {model: model_poses(pycolmap.Reconstruction(str(model))) for model in args.models}
     for model in args.models:
-        print(_line(f"{names[model]} against the truth", score_reconstruction(poses[model], truth)))
+        print(_line(f"{model} against the truth", score_reconstruction(poses[model], truth)))
     for first, second in itertools.combinations(args.models, 2):
         shared = {name: pose for name, pose in poses[first].items() if name in truth}
-        print(_line(f"{names[second]} against {names[first]}", score_reconstruction(poses[second], shared), False))
+        print(_line(f"{second} against {first}", score_reconstruction(poses[second], shared), False))
     if args.ba_from_truth:
         for model in args.models:
             adjusted = adjusted_from_truth(model, truth)
-            print(_line(f"{names[model]} adjusted from the truth, against the truth", score_reconstruction(adjusted, truth)))
+            print(_line(f"{model} adjusted from the truth, against the truth", score_reconstruction(adjusted, truth)))
             mapped = {name: pose for name, pose in poses[model].items() if name in truth}
-            print(_line(f"{names[model]} adjusted from the truth, against the mapped model",
+            print(_line(f"{model} adjusted from the truth, against the mapped model",
                         score_reconstruction(adjusted, mapped), False))
     return 0
 
