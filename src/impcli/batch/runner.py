@@ -128,13 +128,15 @@ def _reads_colour(matcher: "Matcher") -> bool:
 def feature_settings(matcher: "Matcher") -> dict[str, Any]:
     """What makes features differ: the type, the budget, the working size, the weights, and
     colour input where the extractor reads it."""
+    from ..features import takes_detection_threshold
+
     o = matcher.options
     settings = {"features": o.features, "max_keypoints": o.max_keypoints, "resize": o.resize,
                 "feature_weights": o.feature_weights}
     # Recorded only when on (given), so that stores made before the options existed still resume.
     if _reads_colour(matcher):
         settings["colour"] = True
-    if o.detection_threshold is not None and o.features != "rootsift":
+    if o.detection_threshold is not None and takes_detection_threshold(o.features):
         settings["detection_threshold"] = o.detection_threshold
     return settings
 

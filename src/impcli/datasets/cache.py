@@ -225,7 +225,7 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     ``progress`` prints a line per shard on stderr; ``on_progress(seeds done, seeds)`` is
     called after each shard instead, for a progress bar.
     """
-    from ..features import reads_colour
+    from ..features import reads_colour, takes_detection_threshold
 
     repeated = repeated_probability(repeated)
     out = Path(out_dir)
@@ -235,7 +235,7 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     spec = CacheSpec(tex, int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
                      extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
                      cameras=cameras, repeated=repeated, colour=bool(colour) and reads_colour(extractor),
-                     detection_threshold=None if extractor == "rootsift" else detection_threshold)
+                     detection_threshold=detection_threshold if takes_detection_threshold(extractor) else None)
     check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]

@@ -199,7 +199,7 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
     A pair whose files cannot be read is skipped with a message, not fatal: large real
     datasets always hold a few broken files.
     """
-    from ..features import get_extractor, reads_colour
+    from ..features import get_extractor, reads_colour, takes_detection_threshold
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -208,7 +208,7 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
             "version": CACHE_VERSION}
     if colour:  # recorded only when on, so that caches made before the option still match
         spec["colour"] = True
-    if detection_threshold is not None and features != "rootsift":  # likewise
+    if detection_threshold is not None and takes_detection_threshold(features):  # likewise
         spec["detection_threshold"] = detection_threshold
     try:
         check_spec(out, spec)

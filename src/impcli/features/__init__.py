@@ -45,6 +45,12 @@ def get_extractor(
                                               colour=colour, detection_threshold=detection_threshold)
 
 
+def takes_detection_threshold(name: str) -> bool:
+    """Does the feature type `name` have a keypoint score threshold (ALIKED, SuperPoint: class
+    attribute `takes_detection_threshold`), or rank without one (RootSIFT, by response)?"""
+    return bool(getattr(extractor_class(name), "takes_detection_threshold", False))
+
+
 def reads_colour(name: str) -> bool:
     """Can the feature type `name` read colour images (ALIKED, class attribute `reads_colour`),
     or grey only (RootSIFT, SuperPoint)?"""

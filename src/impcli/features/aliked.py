@@ -398,6 +398,8 @@ class ALIKED:
     name = "aliked"
     #: The type can read colour (features.reads_colour); `colour` says whether this one does.
     reads_colour = True
+    #: It keeps the maxima above a score threshold (features.takes_detection_threshold).
+    takes_detection_threshold = True
     #: The default model's; each instance has its network's (64 for aliked-t16).
     descriptor_dim = MODELS[DEFAULT_MODEL].dim
 

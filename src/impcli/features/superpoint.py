@@ -166,6 +166,8 @@ class SuperPoint:
 
     name = "superpoint"
     descriptor_dim = 256
+    #: It keeps the maxima above a score threshold (features.takes_detection_threshold).
+    takes_detection_threshold = True
 
     def __init__(
         self,

@@ -31,13 +31,23 @@ def cache_settings(path: str | Path) -> dict:
     return settings if isinstance(settings, dict) else {}
 
 
+def _built_with(settings: dict) -> str:
+    """The feature type of a cache's settings (RootSIFT, the first type, for caches that record none)."""
+    return str(settings.get("extractor", "rootsift"))
+
+
+def cache_features(path: str | Path) -> str:
+    """The feature type a cache folder holds."""
+    return _built_with(cache_settings(path))
+
+
 def open_cache(path: str, features: str):
     """The cache at `path`, as ImpError unless it exists and holds `features`."""
     from ..datasets.cache import load_cache
 
     settings = cache_settings(path)
     if settings:
-        built_with = settings.get("extractor", "rootsift")
+        built_with = _built_with(settings)
         if built_with != features:
             raise ImpError(f"{path} holds {built_with} features, not {features}; build another cache")
     try:

@@ -46,17 +46,11 @@ def pair_names(seed: int) -> tuple[str, str]:
     return f"seed{seed}/0", f"seed{seed}/1"
 
 
-def cache_features(val_dir: str) -> str:
-    """The feature type a cache folder holds (RootSIFT for caches that record none)."""
-    from .run import cache_settings
-
-    return str(cache_settings(val_dir).get("extractor", "rootsift"))
-
-
 def _baseline_method(spec: str, val_dir: str, options: dict[str, Any]):
     """A nearest-neighbour baseline on the cache's features; options go to its robust estimator."""
     from ..evaluation.methods import BaselineMethod, check_matcher_options, parse_method
     from ..pipeline.options import MatcherOptions
+    from .run import cache_features
 
     method = parse_method(spec)
     if method.learned:
