@@ -32,6 +32,7 @@ from impcli.features.aliked import (
 )
 from impcli.features.base import wants_colour
 from impcli.features.deformable import bilinear_gather, deform_conv2d
+from impcli.features.stacked_map import StackedMap
 from impcli.io.images import LoadedImage, load_image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,6 +123,67 @@ def test_deform_conv_refuses_mismatched_offsets() -> None:
 
 
 # --- detection ------------------------------------------------------------------------------
+
+
+def random_stacked_map(seed: int = 0) -> StackedMap:
+    """Four levels of 8, 4, 4 and 4 channels at 1, 1/2, 1/8 and 1/32 of a padded 64 x 96 map,
+    cropped to 59 x 90 at (2, 3), as ALIKED pads a 59 x 90 image."""
+    generator = torch.Generator().manual_seed(seed)
+    shapes = [(8, 64, 96), (4, 32, 48), (4, 8, 12), (4, 2, 3)]
+    levels = tuple(torch.randn(shape, generator=generator) for shape in shapes)
+    return StackedMap(levels, padded=(64, 96), origin=(2, 3), size=(59, 90))
+
+
+def test_stacked_map_dense_is_the_unit_stack_of_upsampled_levels() -> None:
+    stacked = random_stacked_map()
+    dense = stacked.dense()
+    assert dense.shape == (20, 59, 90)
+    torch.testing.assert_close(dense.norm(dim=0), torch.ones(59, 90))
+    # Pixel (0, 0) of the crop is padded pixel (3, 2); level 0 is at full resolution.
+    full = stacked.levels[0][:, 2, 3]
+    torch.testing.assert_close(dense[:8, 0, 0] / dense[:8, 0, 0].norm(), full / full.norm())
+    # The corners of an aligned-corners upsampling are the corners of the coarse level.
+    corner = torch.cat([level[:, 0, 0] for level in stacked.levels])
+    padded = StackedMap(stacked.levels, (64, 96), (0, 0), (64, 96)).dense()
+    torch.testing.assert_close(padded[:, 0, 0], corner / corner.norm())
+
+
+def test_stacked_map_pixels_and_samples_equal_the_dense_maps() -> None:
+    stacked = random_stacked_map()
+    dense = stacked.dense()
+    generator = torch.Generator().manual_seed(1)
+    x = torch.randint(0, 90, (500,), generator=generator)
+    y = torch.randint(0, 59, (500,), generator=generator)
+    torch.testing.assert_close(stacked.at_pixels(x, y), dense[:, y, x].t(), atol=1e-5, rtol=1e-5)
+    # Fractional positions, some beyond the borders (where grid_sample pads with zeros).
+    px = torch.rand(800, generator=generator) * 96 - 3
+    py = torch.rand(800, generator=generator) * 65 - 3
+    grid = torch.stack([2 * px / 89 - 1, 2 * py / 58 - 1], dim=-1).view(1, 1, -1, 2)
+    expected = F.grid_sample(dense[None], grid, mode="bilinear", align_corners=True)[0, :, 0].t()
+    torch.testing.assert_close(stacked.bilinear(px, py), expected, atol=1e-5, rtol=1e-5)
+    outside = (px <= -1) | (px >= 90) | (py <= -1) | (py >= 59)
+    assert outside.any() and bool((stacked.bilinear(px, py)[outside] == 0).all())
+
+
+def test_network_scores_and_map_equal_the_dense_formulation(random_aliked: Path) -> None:
+    """The score head mixes each level down before upsampling it; the dense map it replaced
+    stacked the upsampled levels first. Linear steps in either order: the same scores."""
+    net = load_aliked_net(random_aliked)
+    image = torch.rand(1, 3, 45, 70, generator=torch.Generator().manual_seed(2))
+    with torch.inference_mode():
+        features, scores = net(image)
+        padded = features.padded
+        upsampled = [features.levels[0]] + [
+            F.interpolate(level[None], size=padded, mode="bilinear", align_corners=True)[0]
+            for level in features.levels[1:]
+        ]
+        stacked = torch.cat(upsampled)[None]
+        top, left = features.origin
+        expected = torch.sigmoid(net.score_head(stacked))[..., top : top + 45, left : left + 70]
+    assert padded == (64, 96) and features.size == (45, 70) and features.channels == net.config.dim
+    torch.testing.assert_close(scores, expected, atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="one image at a time"):
+        net(torch.rand(2, 3, 32, 32))
 
 
 def test_detect_keypoints_threshold_border_and_budget() -> None:
