@@ -8,13 +8,17 @@ the choices of threads and precision follow their rules.
 from __future__ import annotations
 
 import math
+import os
+import platform
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
 from impcli import ImpError, Matcher
-from impcli import devices
+from impcli import allocator, devices
 from impcli.evaluation.benchmark import top_n
 from impcli.models import sinkhorn as sk
 from impcli.models.imp import (IMP, IMPConfig, KeyScores, _softmax_in_place, fused_key_scores, fused_key_scores_pay,
@@ -266,6 +270,57 @@ def test_explicit_threads_reach_torch() -> None:
         assert devices.set_threads(1) == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+FAULTS_SCRIPT = """
+import resource, sys, numpy as np
+from impcli.allocator import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+first = np.ones(25_000_000)  # 200 MB: above glibc's threshold for a fresh mapping
+del first
+before = faults()
+second = np.ones(25_000_000)
+print(faults() - before)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
+def test_kept_memory_is_reused_without_page_faults() -> None:
+    """A freed 200 MB block comes back for the next one instead of fresh pages, each faulted in."""
+    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
+    env.pop("GLIBC_TUNABLES", None)
+
+    def faults(mode: str) -> int:
+        out = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, mode], env=env, capture_output=True, text=True,
+                             check=True)
+        return int(out.stdout.split()[-1])
+
+    default, kept = faults("default"), faults("keep")
+    assert default >= 50 and kept * 10 < default
+
+
+def test_keep_freed_memory_passes_the_setting_on_and_respects_the_users() -> None:
+    if platform.libc_ver()[0] == "glibc":
+        environ: dict[str, str] = {"HOME": "/x"}
+        assert allocator.keep_freed_memory(environ) is True
+        assert environ == {"HOME": "/x", **allocator.MALLOC_VARIABLES}  # for worker processes
+    for chosen in ({"MALLOC_TRIM_THRESHOLD_": "131072"}, {"GLIBC_TUNABLES": "glibc.malloc.mmap_max=4"}):
+        environ = dict(chosen)
+        assert allocator.keep_freed_memory(environ) is False and environ == chosen
+
+
+def test_every_command_keeps_freed_memory(monkeypatch) -> None:
+    from click.testing import CliRunner
+
+    from impcli.cli import main
+
+    calls: list[bool] = []
+    monkeypatch.setattr(main, "keep_freed_memory", lambda: calls.append(True) or True)
+    result = CliRunner().invoke(main.cli, ["compare", "--help"])
+    assert result.exit_code == 0 and calls == [True]
 
 
 def test_precision_rules(monkeypatch) -> None:

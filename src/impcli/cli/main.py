@@ -10,6 +10,7 @@ from __future__ import annotations
 import click
 
 from .. import __version__
+from ..allocator import keep_freed_memory
 from .average import average_command
 from .batch import batch
 from .bench import bench
@@ -54,7 +55,8 @@ stderr and exit status 1; `imp batch` exits with 2 when some pairs failed.
 @click.group(help=HELP, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, "--version", "-V", prog_name="imp", message="%(prog)s (impcli) %(version)s")
 def cli() -> None:
-    pass
+    # A command owns its process: freed tensors' memory is kept for reuse (allocator.py says why).
+    keep_freed_memory()
 
 
 cli.add_command(match)
