@@ -129,7 +129,7 @@ def random_stacked_map(seed: int = 0) -> StackedMap:
     """Four levels of 8, 4, 4 and 4 channels at 1, 1/2, 1/8 and 1/32 of a padded 64 x 96 map,
     cropped to 59 x 90 at (2, 3), as ALIKED pads a 59 x 90 image."""
     generator = torch.Generator().manual_seed(seed)
-    shapes = [(8, 64, 96), (4, 32, 48), (4, 8, 12), (4, 2, 3)]
+    shapes = [(64, 96, 8), (32, 48, 4), (8, 12, 4), (2, 3, 4)]  # channels-last
     levels = tuple(torch.randn(shape, generator=generator) for shape in shapes)
     return StackedMap(levels, padded=(64, 96), origin=(2, 3), size=(59, 90))
 
@@ -140,10 +140,10 @@ def test_stacked_map_dense_is_the_unit_stack_of_upsampled_levels() -> None:
     assert dense.shape == (20, 59, 90)
     torch.testing.assert_close(dense.norm(dim=0), torch.ones(59, 90))
     # Pixel (0, 0) of the crop is padded pixel (3, 2); level 0 is at full resolution.
-    full = stacked.levels[0][:, 2, 3]
+    full = stacked.levels[0][2, 3]
     torch.testing.assert_close(dense[:8, 0, 0] / dense[:8, 0, 0].norm(), full / full.norm())
     # The corners of an aligned-corners upsampling are the corners of the coarse level.
-    corner = torch.cat([level[:, 0, 0] for level in stacked.levels])
+    corner = torch.cat([level[0, 0] for level in stacked.levels])
     padded = StackedMap(stacked.levels, (64, 96), (0, 0), (64, 96)).dense()
     torch.testing.assert_close(padded[:, 0, 0], corner / corner.norm())
 
@@ -173,9 +173,10 @@ def test_network_scores_and_map_equal_the_dense_formulation(random_aliked: Path)
     with torch.inference_mode():
         features, scores = net(image)
         padded = features.padded
-        upsampled = [features.levels[0]] + [
+        channels_first = [level.permute(2, 0, 1) for level in features.levels]
+        upsampled = [channels_first[0]] + [
             F.interpolate(level[None], size=padded, mode="bilinear", align_corners=True)[0]
-            for level in features.levels[1:]
+            for level in channels_first[1:]
         ]
         stacked = torch.cat(upsampled)[None]
         top, left = features.origin

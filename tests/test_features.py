@@ -22,6 +22,7 @@ from impcli.features.superpoint import (
     load_superpoint_net,
     sample_descriptors,
     simple_nms,
+    sliding_max,
 )
 from impcli.io.images import load_image
 from impcli.weights import cache_dir, resolve_weights, weights_dir
@@ -338,6 +339,21 @@ def test_nms_keeps_window_maxima_and_recovers_chains() -> None:
     scores[0, 3, 15] = 0.5  # isolated
     kept = torch.nonzero(simple_nms(scores, 4)[0]).tolist()
     assert kept == [[3, 15], [10, 2], [10, 10]]
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3, 4, 8])
+def test_sliding_maxima_are_the_max_pool_windows(radius: int) -> None:
+    generator = torch.Generator().manual_seed(radius)
+    scores = torch.rand(2, 23, 31, generator=generator)
+    scores[0, 5:9, 5:9] = 0.5  # ties
+    binary = (scores > 0.8).float()  # as simple_nms pools its masks
+    for x in (scores, binary, -scores):
+        size = 2 * radius + 1
+        expected = torch.nn.functional.max_pool2d(x, (1, size), stride=1, padding=(0, radius))
+        assert torch.equal(sliding_max(x, radius, dim=-1), expected)
+        expected = torch.nn.functional.max_pool2d(x, (size, 1), stride=1, padding=(radius, 0))
+        assert torch.equal(sliding_max(x, radius, dim=-2), expected)
+        assert torch.equal(sliding_max(x, radius, dim=1), expected)
 
 
 def test_descriptor_sampling_uses_cell_centres() -> None:

@@ -198,7 +198,8 @@ def pointwise(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """A 1x1 convolution without bias of one image (1, C, H, W) as one matrix product.
 
     On a CPU this ran 2-5x faster than `F.conv2d` on ALIKED's full-resolution maps (16 -> 32
-    channels at 1024 x 704: 59 against 125 ms; 32 -> 8: 16 against 81 ms; 2 threads, AVX2).
+    channels at 1024 x 704: 59 against 125 ms; 32 -> 8: 16 against 81 ms; 2 threads, AVX2);
+    with the output channels-last, (H * W, C), 16 -> 32 took 18 ms.
     """
     _, _, h, w = x.shape
     return (weight.flatten(1) @ x[0].flatten(1)).view(1, -1, h, w)
@@ -296,20 +297,22 @@ class ALIKEDNet(nn.Module):
         x2 = self.block2(F.avg_pool2d(x1, 2))
         x3 = self.block3(F.avg_pool2d(x2, 4))
         x4 = self.block4(F.avg_pool2d(x3, 4))
-        encoded = (x1, x2, x3, x4)
-        levels = [F.selu(pointwise(level, conv.weight)) for conv, level in zip(self.aggregation, encoded)]
-        padded = x.shape[-2:]
+        height, width = x.shape[-2:]
+        # Full resolution straight into channels-last rows (H * W, C), the layout StackedMap
+        # gathers from; as one matrix product it is also the fastest 1x1 convolution here.
+        full = F.selu(x1[0].flatten(1).t() @ self.conv1.weight.flatten(1).t())
+        coarse = [F.selu(pointwise(x, conv.weight)) for conv, x in zip(self.aggregation[1:], (x2, x3, x4))]
         # The score head's first layer, a 1x1 convolution of the stacked map, is linear, as is
         # upsampling: each level is mixed down to the head's few channels first, then upsampled.
-        first, rest = self.score_head[0], self.score_head[1:]
-        summed = pointwise(levels[0], first.weight[:, : levels[0].shape[1]])
-        start = levels[0].shape[1]
-        for level in levels[1:]:
-            mixed = pointwise(level, first.weight[:, start : start + level.shape[1]])
-            summed = summed + F.interpolate(mixed, size=padded, mode="bilinear", align_corners=True)
-            start += level.shape[1]
+        first, rest = self.score_head[0].weight.flatten(1), self.score_head[1:]
+        quarter = full.shape[1]
+        summed = (first[:, :quarter] @ full.t()).view(1, -1, height, width)
+        for i, level in enumerate(coarse, start=1):
+            mixed = pointwise(level, first[:, i * quarter : (i + 1) * quarter])
+            summed = summed + F.interpolate(mixed, size=(height, width), mode="bilinear", align_corners=True)
         scores = torch.sigmoid(rest(summed))[..., top : top + h, left : left + w]
-        features = StackedMap(tuple(level[0] for level in levels), tuple(padded), (top, left), (h, w))
+        levels = [full.view(height, width, quarter)] + [level[0].permute(1, 2, 0).contiguous() for level in coarse]
+        features = StackedMap(tuple(levels), (height, width), (top, left), (h, w))
         return features, scores
 
     @property
