@@ -32,7 +32,7 @@ def bilinear_gather(x: torch.Tensor, py: torch.Tensor, px: torch.Tensor) -> torc
             inside = (yy >= 0) & (yy <= h - 1) & (xx >= 0) & (xx <= w - 1)
             index = first + yy.clamp(0, h - 1).long() * w + xx.clamp(0, w - 1).long()
             weight = wy * wx * inside
-            out = out + rows[index.reshape(-1)].view(b, *shape, c) * weight.unsqueeze(-1)
+            out.addcmul_(rows[index.reshape(-1)].view(b, *shape, c), weight.unsqueeze(-1))
     return out
 
 
@@ -66,13 +66,15 @@ def deform_conv2d(
     )
     rows = torch.arange(h_out, device=x.device, dtype=x.dtype) - ph
     cols = torch.arange(w_out, device=x.device, dtype=x.dtype) - pw
-    offset = offset.view(b, taps, 2, h_out, w_out)
-    # Sample positions of every tap at every output pixel: (B, taps, H_out, W_out).
-    py = rows.view(1, 1, -1, 1) + grid_i.reshape(1, taps, 1, 1) + offset[:, :, 0]
-    px = cols.view(1, 1, 1, -1) + grid_j.reshape(1, taps, 1, 1) + offset[:, :, 1]
-    samples = bilinear_gather(x, py, px)  # (B, taps, H_out, W_out, C)
+    # (B, H_out, W_out, taps, 2): the taps of a pixel side by side, so that the gathered samples
+    # are already the rows of the matrix product below.
+    offset = offset.view(b, taps, 2, h_out, w_out).permute(0, 3, 4, 1, 2)
+    # Sample positions of every tap at every output pixel: (B, H_out, W_out, taps).
+    py = rows.view(1, -1, 1, 1) + grid_i.reshape(1, 1, 1, taps) + offset[..., 0]
+    px = cols.view(1, 1, -1, 1) + grid_j.reshape(1, 1, 1, taps) + offset[..., 1]
+    samples = bilinear_gather(x, py, px)  # (B, H_out, W_out, taps, C)
     # The convolution proper: one matrix product over (tap, channel) per output pixel.
-    columns = samples.permute(0, 2, 3, 1, 4).reshape(b, h_out * w_out, taps * c)
+    columns = samples.reshape(b, h_out * w_out, taps * c)
     kernel = weight.permute(0, 2, 3, 1).reshape(o, taps * c)  # (O, tap, C) flattened like columns
     out = (columns @ kernel.t()).permute(0, 2, 1).reshape(b, o, h_out, w_out)
     if bias is not None:
