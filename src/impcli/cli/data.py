@@ -48,6 +48,14 @@ def _log_lines(quiet: bool) -> bool:
     return not quiet and not stderr_console().is_terminal
 
 
+#: --feature-weights of the commands that build caches or train (the matching commands' is a
+#: MatcherOptions field): a missing file or unknown name is the extractor's one-line error.
+feature_weights_option = click.option(
+    "--feature-weights", metavar="PATH", default=None,
+    help="Extractor weights: your superpoint_v1.pth for --features superpoint; for ALIKED a file, or a published "
+         "model by name (aliked-n16rot, aliked-n32; default: aliked-n16, found as `imp info` says).")
+
+
 @click.group("data")
 def data() -> None:
     """Build a training cache (features and ground-truth matches, in shards) for `imp train --data`.
@@ -71,9 +79,7 @@ def data() -> None:
               help="Keypoints per view.")
 @click.option("--features", type=click.Choice(EXTRACTORS), default="rootsift", show_default=True,
               help="Local features stored in the cache.")
-@click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Your superpoint_v1.pth for --features superpoint, or an ALIKED file (default: found as "
-                   "`imp info` says).")
+@feature_weights_option
 @texture_options
 @click.option("--shard-size", type=click.IntRange(min=1), default=200, show_default=True, help="Pairs per shard file.")
 @click.option("--width", type=click.IntRange(min=16), default=640, show_default=True)
@@ -130,8 +136,7 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
 @click.option("--max-overlap", type=click.FloatRange(0.0, 1.0), default=0.7, show_default=True)
 @click.option("--features", type=click.Choice(EXTRACTORS), default="rootsift", show_default=True,
               help="Local features stored in the cache.")
-@click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Your superpoint_v1.pth, for --features superpoint.")
+@feature_weights_option
 @click.option("--max-keypoints", type=click.IntRange(1, 32767), default=1024, show_default=True)
 @click.option("--resize", type=click.IntRange(min=0), default=640, show_default=True,
               help="Long side for extraction, in pixels; 0 keeps the full size.")

@@ -7,7 +7,7 @@ import click
 from ..features import EXTRACTORS, extractor_class
 from ..pipeline.options import MatcherOptions
 from .common import user_errors
-from .data import texture_folder, texture_options
+from .data import feature_weights_option, texture_folder, texture_options
 
 
 @click.command("train")
@@ -26,8 +26,7 @@ from .data import texture_folder, texture_options
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes for building data.")
 @click.option("--features", type=click.Choice(EXTRACTORS), default=MatcherOptions.features, show_default=True,
               help="Feature type the matcher is trained for.")
-@click.option("--feature-weights", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Your superpoint_v1.pth, for --features superpoint.")
+@feature_weights_option
 @click.option("--steps", type=int, default=6000, show_default=True)
 @click.option("--batch-size", type=int, default=4, show_default=True)
 @click.option("--keypoints", "num_keypoints", type=int, default=512, show_default=True,

@@ -144,17 +144,22 @@ def pack_records(records: list[dict]) -> dict[str, np.ndarray]:
     return out
 
 
-def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpec) -> dict:
-    """Build (or skip, if it exists) one shard; returns a small summary for progress reports."""
+def spec_extractor(spec: CacheSpec):
+    """The extractor a cache's features come from; ImpError for missing weights or an unknown model."""
     from ..features import get_extractor
 
+    return get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights,
+                         colour=spec.colour, detection_threshold=spec.detection_threshold)
+
+
+def build_shard(out_dir: str | Path, first_seed: int, count: int, spec: CacheSpec) -> dict:
+    """Build (or skip, if it exists) one shard; returns a small summary for progress reports."""
     path = Path(out_dir) / shard_name(first_seed, count)
     if path.exists():
         return {"path": str(path), "skipped": True, "pairs": 0}
     t0 = time.perf_counter()
     bank = TextureBank(spec.texture_dir, repeated=spec.repeated)
-    extractor = get_extractor(spec.extractor, max_keypoints=spec.max_keypoints, weights=spec.extractor_weights,
-                              colour=spec.colour, detection_threshold=spec.detection_threshold)
+    extractor = spec_extractor(spec)
     if spec.max_keypoints > np.iinfo(np.int16).max:
         raise ValueError("max_keypoints must fit int16 match indices")
     records = [r for r in (_pair_record(s, bank, extractor, spec) for s in range(first_seed, first_seed + count)) if r is not None]
@@ -204,6 +209,15 @@ def check_spec(out_dir: Path, spec: dict) -> None:
         os.replace(tmp, meta)
 
 
+def recorded_weights(weights: str | Path | None) -> str | None:
+    """How a cache records the extractor's weights: an existing file by its absolute path; anything
+    else (a published model's name, such as aliked-n16rot) as given, for the extractor to look up."""
+    if not weights:
+        return None
+    path = Path(weights)
+    return str(path.resolve()) if path.exists() else str(weights)
+
+
 def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: int = 1, max_keypoints: int = 1024,
                 texture_dir: str | Path | None = None, shard_size: int = 200, progress: bool = True,
                 size: tuple[int, int] = (640, 480), extractor: str = "rootsift",
@@ -233,9 +247,10 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     # No folder: procedural textures only, recorded as null so no folder can match it.
     tex = str(Path(texture_dir).resolve()) if texture_dir is not None else None
     spec = CacheSpec(tex, int(max_keypoints), (int(size[0]), int(size[1])), extractor=extractor,
-                     extractor_weights=str(Path(extractor_weights).resolve()) if extractor_weights else None,
+                     extractor_weights=recorded_weights(extractor_weights),
                      cameras=cameras, repeated=repeated, colour=bool(colour) and reads_colour(extractor),
                      detection_threshold=detection_threshold if takes_detection_threshold(extractor) else None)
+    spec_extractor(spec)  # missing weights fail here, before the folder is claimed as a cache
     check_spec(out, spec.to_json())
     plan = _shard_plan(int(start_seed), int(num_pairs), int(shard_size))
     tasks = [(str(out), first, count, spec) for first, count in plan]

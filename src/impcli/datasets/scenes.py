@@ -210,12 +210,13 @@ def build_scene_cache(out_dir: PathLike, pairs: list[ScenePair], features: str =
         spec["colour"] = True
     if detection_threshold is not None and takes_detection_threshold(features):  # likewise
         spec["detection_threshold"] = detection_threshold
+    # Missing weights fail before the folder is claimed as a cache.
+    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights, colour=colour,
+                              detection_threshold=detection_threshold)
     try:
         check_spec(out, spec)
     except ValueError as exc:
         raise ImpError(str(exc)) from None
-    extractor = get_extractor(features, max_keypoints=max_keypoints, weights=feature_weights, colour=colour,
-                              detection_threshold=detection_threshold)
     paths, t0 = [], time.perf_counter()
     for first in range(0, len(pairs), shard_size):
         count = min(shard_size, len(pairs) - first)
