@@ -301,19 +301,24 @@ class ALIKEDNet(nn.Module):
         # Full resolution straight into channels-last rows (H * W, C), the layout StackedMap
         # gathers from; as one matrix product it is also the fastest 1x1 convolution here.
         full = F.selu(x1[0].flatten(1).t() @ self.conv1.weight.flatten(1).t())
-        coarse = [F.selu(pointwise(x, conv.weight)) for conv, x in zip(self.aggregation[1:], (x2, x3, x4))]
-        # The score head's first layer, a 1x1 convolution of the stacked map, is linear, as is
-        # upsampling: each level is mixed down to the head's few channels first, then upsampled.
+        coarse = [F.selu(pointwise(level, conv.weight)) for conv, level in zip(self.aggregation[1:], (x2, x3, x4))]
+        scores = self.score_map(full, coarse, (height, width))[..., top : top + h, left : left + w]
+        levels = [full.view(height, width, -1)] + [level[0].permute(1, 2, 0).contiguous() for level in coarse]
+        return StackedMap(tuple(levels), (height, width), (top, left), (h, w)), scores
+
+    def score_map(self, full: torch.Tensor, coarse: list[torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
+        """(1, 1, H, W) keypoint scores from the levels: `full` (H * W, C), `coarse` each (1, C, h, w).
+
+        The head's first layer, a 1x1 convolution of the stacked map, is linear, as is upsampling:
+        each level is mixed down to the head's few channels first, then upsampled.
+        """
         first, rest = self.score_head[0].weight.flatten(1), self.score_head[1:]
         quarter = full.shape[1]
-        summed = (first[:, :quarter] @ full.t()).view(1, -1, height, width)
+        summed = (first[:, :quarter] @ full.t()).view(1, -1, *size)
         for i, level in enumerate(coarse, start=1):
             mixed = pointwise(level, first[:, i * quarter : (i + 1) * quarter])
-            summed = summed + F.interpolate(mixed, size=(height, width), mode="bilinear", align_corners=True)
-        scores = torch.sigmoid(rest(summed))[..., top : top + h, left : left + w]
-        levels = [full.view(height, width, quarter)] + [level[0].permute(1, 2, 0).contiguous() for level in coarse]
-        features = StackedMap(tuple(levels), (height, width), (top, left), (h, w))
-        return features, scores
+            summed = summed + F.interpolate(mixed, size=size, mode="bilinear", align_corners=True)
+        return torch.sigmoid(rest(summed))
 
     @property
     def aggregation(self) -> tuple[nn.Conv2d, ...]:
