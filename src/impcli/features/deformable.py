@@ -12,6 +12,24 @@ from __future__ import annotations
 import torch
 
 
+def bilinear_corners(py: torch.Tensor, px: torch.Tensor, h: int, w: int
+                     ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """The four corners around fractional pixel positions (row `py`, column `px`) of an (h, w) map.
+
+    Each corner is (row, column, weight): integer indices clamped into the map, and the bilinear
+    weight, zero for a corner that lies outside, so that samples fade to zero within one pixel
+    of the border and are zero beyond it (as grid_sample's zero padding).
+    """
+    y0, x0 = torch.floor(py), torch.floor(px)
+    ly, lx = py - y0, px - x0
+    corners = []
+    for yy, wy in ((y0, 1 - ly), (y0 + 1, ly)):
+        for xx, wx in ((x0, 1 - lx), (x0 + 1, lx)):
+            inside = (yy >= 0) & (yy <= h - 1) & (xx >= 0) & (xx <= w - 1)
+            corners.append((yy.clamp(0, h - 1).long(), xx.clamp(0, w - 1).long(), wy * wx * inside))
+    return corners
+
+
 def bilinear_gather(x: torch.Tensor, py: torch.Tensor, px: torch.Tensor) -> torch.Tensor:
     """Sample (B, C, H, W) `x` at pixel positions (row `py`, column `px`), each (B, *S).
 
@@ -24,15 +42,10 @@ def bilinear_gather(x: torch.Tensor, py: torch.Tensor, px: torch.Tensor) -> torc
     # (B * H * W, C): one row per pixel, so that a gather is a plain row lookup.
     rows = x.permute(0, 2, 3, 1).reshape(b * h * w, c)
     first = (torch.arange(b, device=x.device) * (h * w)).view(b, *([1] * len(shape)))
-    y0, x0 = torch.floor(py), torch.floor(px)
-    ly, lx = py - y0, px - x0
     out = x.new_zeros((b, *shape, c))
-    for yy, wy in ((y0, 1 - ly), (y0 + 1, ly)):
-        for xx, wx in ((x0, 1 - lx), (x0 + 1, lx)):
-            inside = (yy >= 0) & (yy <= h - 1) & (xx >= 0) & (xx <= w - 1)
-            index = first + yy.clamp(0, h - 1).long() * w + xx.clamp(0, w - 1).long()
-            weight = wy * wx * inside
-            out.addcmul_(rows[index.reshape(-1)].view(b, *shape, c), weight.unsqueeze(-1))
+    for row, col, weight in bilinear_corners(py, px, h, w):
+        index = first + row * w + col
+        out.addcmul_(rows[index.reshape(-1)].view(b, *shape, c), weight.unsqueeze(-1))
     return out
 
 

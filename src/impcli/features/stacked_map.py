@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .deformable import bilinear_corners
+
 
 @dataclass(frozen=True)
 class StackedMap:
@@ -50,16 +52,7 @@ class StackedMap:
         As `F.grid_sample(dense, ..., align_corners=True)` with zero padding: each of the four
         corners around a position that lies outside the map contributes zero.
         """
-        height, width = self.size
-        x0, y0 = torch.floor(px), torch.floor(py)
-        lx, ly = px - x0, py - y0
-        xs, ys, weights = [], [], []
-        for yy, wy in ((y0, 1 - ly), (y0 + 1, ly)):
-            for xx, wx in ((x0, 1 - lx), (x0 + 1, lx)):
-                inside = (xx >= 0) & (xx <= width - 1) & (yy >= 0) & (yy <= height - 1)
-                xs.append(xx.clamp(0, width - 1).long())
-                ys.append(yy.clamp(0, height - 1).long())
-                weights.append(wx * wy * inside)
+        ys, xs, weights = zip(*bilinear_corners(py, px, *self.size))
         n = len(px)
         corners = self._stacked(torch.cat(xs), torch.cat(ys))
         # Each corner's unit length folds into its weight: the corners are never divided.
@@ -74,8 +67,8 @@ class StackedMap:
         top, left = self.origin
         rows, cols = y + top, x + left
         height, width = self.padded
-        stacked = self.levels[0].new_empty((len(x), self.channels))
         full = self.levels[0]
+        stacked = full.new_empty((len(x), self.channels))
         start = full.shape[-1]
         torch.index_select(full.view(height * width, start), 0, rows * width + cols, out=stacked[:, :start])
         for level in self.levels[1:]:
