@@ -15,6 +15,16 @@ DATA = Path(__file__).parent / "data"
 FAST_OPTIONS = ["--max-keypoints", "256", "--resize", "320", "--threads", "1"]
 
 
+def load_tool(name: str):
+    """tools/<name>.py as a module (the tools are scripts, not part of the package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "tools" / f"{name}.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
 @pytest.fixture(scope="session")
 def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """imp_rootsift.pt holding a seeded random 3-block IMP network."""

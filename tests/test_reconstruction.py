@@ -21,6 +21,7 @@ from impcli.reconstruction import CameraOptions, MapperOptions, map_database, re
 from impcli.reconstruction.cameras import CameraPrior, assign_cameras, camera_priors, shares_camera
 from impcli.reconstruction.evaluate import evaluate_sfm, read_truth
 from impcli.reconstruction.mapping import import_pycolmap
+from conftest import load_tool
 
 pycolmap = pytest.importorskip("pycolmap", reason='reconstruction needs pycolmap: pip install -e ".[colmap]"')
 
@@ -369,18 +370,9 @@ def test_a_photo_the_reference_lacks_is_listed_unregistered(run, tmp_path):
     assert {cameras[image.name] for image in reference.images.values()} == set(reference.cameras)
 
 
-def _tool(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "tools" / f"{name}.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
-
-
 def test_the_sfm_noise_tool_reproduces_a_run_with_nothing_left_out(run, capsys):
     out, result, _ = run
-    tool = _tool("sfm_noise")
+    tool = load_tool("sfm_noise")
     truth, _ = read_truth(SCENE)
     expected = score_reconstruction(result.mapping.poses, truth)
     assert tool.main([str(SCENE), str(out), "--drop", "0", "--draws", "1"]) == 0
@@ -396,7 +388,7 @@ def test_the_match_precision_tool_counts_every_verified_match(run, capsys):
         verified = sum(len(g.inlier_matches) for g in db.read_two_view_geometries()[1])
     finally:
         db.close()
-    assert _tool("match_precision").main([str(SCENE), str(out / "database.db")]) == 0
+    assert load_tool("match_precision").main([str(SCENE), str(out / "database.db")]) == 0
     line = capsys.readouterr().out
     assert f"{verified:,} verified matches" in line
     median = float(re.search(r"median ([0-9.]+) px", line).group(1))
@@ -410,7 +402,7 @@ def test_the_sfm_agreement_tool_scores_models_against_the_truth_and_each_other(r
     truth, _ = read_truth(SCENE)
     expected = score_reconstruction(result.mapping.poses, truth)
     model = out / "model"
-    assert _tool("sfm_agreement").main([str(SCENE), str(model), str(model), "--ba-from-truth"]) == 0
+    assert load_tool("sfm_agreement").main([str(SCENE), str(model), str(model), "--ba-from-truth"]) == 0
     lines = capsys.readouterr().out.splitlines()
     against_truth = [line for line in lines if line.startswith(f"{model} against the truth")]
     assert len(against_truth) == 2 and f"AUC@1 {100 * expected.auc[0]:.1f}," in against_truth[0]

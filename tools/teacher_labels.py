@@ -8,8 +8,9 @@ name, are paired with their neighbours (1, 2, 3 and 5 apart in folders of up to 
 MegaDepth-trained ALIKED model, `tools/lightglue_reference.py`, with its early stop and no point
 pruning, so that its assignment covers every keypoint) matches the two images; a calibrated pose
 is fitted to its matches (MAGSAC++ and a refit, 1 px) with intrinsics guessed from the image
-size (focal 1.2 x the long side; the photos carry no calibration). Labels, in impcli's cache
-format (`impcli.datasets.cache`), one shard per scene folder:
+size (impcli's `default_intrinsics`: focal 1.2 x the long side; the photos carry no
+calibration). Labels, in impcli's cache format (`impcli.datasets.cache`), one shard per scene
+folder:
 
 - matches: the teacher's matches within 2 px (Sampson) of that pose;
 - unmatched: keypoints the teacher left unmatched with a dustbin probability above 0.8;
@@ -38,7 +39,6 @@ import lightglue_reference as reference  # noqa: E402
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MATCH_PX = 2.0
 DUSTBIN = 0.8
-FOCAL_OVER_SIDE = 1.2
 MIN_KEYPOINTS = 600  # a training sample takes 512 from each image
 MIN_TEACHER_MATCHES = 60
 
@@ -47,12 +47,6 @@ def neighbour_pairs(count: int) -> list[tuple[int, int]]:
     """Index pairs of a folder of `count` images sorted by name."""
     gaps = (1, 2, 3, 5) if count <= 30 else (1, 3)
     return [(i, i + g) for i in range(count) for g in gaps if i + g < count]
-
-
-def guessed_K(image_size: tuple[int, int]) -> np.ndarray:
-    w, h = image_size
-    f = FOCAL_OVER_SIDE * max(w, h)
-    return np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
 
 
 class Teacher:
@@ -78,12 +72,13 @@ class Teacher:
 def label_pair(teacher: Teacher, f0, f1, min_inliers: int) -> dict | None:
     """A cache record of one pair, or None when the teacher's geometry is too weak."""
     from impcli.geometry.epipolar import essential_from_pose, fundamental_from_essential, sampson_distance
+    from impcli.geometry.pose import default_intrinsics
     from impcli.pipeline.geometry import estimate_pose
 
     matches, dustbin0, dustbin1 = teacher(f0, f1)
     if len(matches) < max(min_inliers, MIN_TEACHER_MATCHES):
         return None
-    K0, K1 = guessed_K(f0.image_size), guessed_K(f1.image_size)
+    K0, K1 = default_intrinsics(*f0.image_size), default_intrinsics(*f1.image_size)
     x0, x1 = f0.keypoints[matches[:, 0]], f1.keypoints[matches[:, 1]]
     pose = estimate_pose(x0, x1, f0.image_size, f1.image_size, K0, K1, 1.0, 0.9999, refine=True).geometry
     if pose.R is None or pose.inliers is None or pose.inliers.sum() < min_inliers:
