@@ -375,7 +375,8 @@ def test_the_sfm_noise_tool_reproduces_a_run_with_nothing_left_out(run, capsys):
     tool = load_tool("sfm_noise")
     truth, _ = read_truth(SCENE)
     expected = score_reconstruction(result.mapping.poses, truth)
-    assert tool.main([str(SCENE), str(out), "--drop", "0", "--draws", "1"]) == 0
+    # One mapper thread, as the run was mapped: COLMAP's multi-threaded mapping is not repeatable.
+    assert tool.main([str(SCENE), str(out), "--drop", "0", "--draws", "1", "--threads", "1"]) == 0
     assert f"AUC@1 {100 * expected.auc[0]:.2f} +- 0.00" in capsys.readouterr().out
 
 

@@ -23,6 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run", type=Path)
     parser.add_argument("--drop", type=float, default=0.1)
     parser.add_argument("--draws", type=int, default=6)
+    parser.add_argument("--threads", type=int, default=-1,
+                        help="mapper threads (-1: all); 1 maps deterministically, as a run mapped with 1")
     args = parser.parse_args(argv)
 
     import numpy as np
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             database = Path(work) / "database.db"
             write_colmap_database(database, images, pairs)
             assign_cameras(database, priors, shares_camera("auto", priors))
-            result = map_database(database, args.scene / "images", work, MapperOptions(refine_intrinsics=False))
+            result = map_database(database, args.scene / "images", work, MapperOptions(refine_intrinsics=False, threads=args.threads))
         score = score_reconstruction(result.poses, truth)
         auc1.append(100 * score.auc[0])
         centre.append(100 * score.median_centre_error)
