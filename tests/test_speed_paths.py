@@ -302,6 +302,53 @@ def test_kept_memory_is_reused_without_page_faults() -> None:
     assert default >= 50 and kept * 10 < default
 
 
+HUGE_PAGES_SCRIPT = """
+import resource, sys, torch
+from impcli.models import workspace
+if sys.argv[1] == "plain":
+    workspace.advise_huge_pages = lambda address, length: False
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+workspace.Workspace().take("attention0", (16 * 2**20,), torch.float32, torch.device("cpu")).fill_(1.0)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def transparent_huge_pages() -> str | None:
+    """The kernel's transparent huge page mode (always, madvise, never), or None off Linux."""
+    try:
+        text = open("/sys/kernel/mm/transparent_hugepage/enabled").read()
+    except OSError:
+        return None
+    return text.split("[", 1)[1].split("]", 1)[0] if "[" in text else None
+
+
+@pytest.mark.skipif(transparent_huge_pages() not in ("always", "madvise"), reason="no transparent huge pages")
+def test_workspace_memory_is_faulted_in_huge_pages() -> None:
+    """A new 64 MB slot, filled: 16,384 small-page faults without the advice, a few dozen with it."""
+    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
+    env.pop("GLIBC_TUNABLES", None)  # glibc's own defaults: a fresh mapping for the buffer
+
+    def faults(mode: str) -> int:
+        out = subprocess.run([sys.executable, "-c", HUGE_PAGES_SCRIPT, mode], env=env, capture_output=True,
+                             text=True, check=True)
+        return int(out.stdout.split()[-1])
+
+    advised = faults("advised")
+    assert advised < 1000
+    if transparent_huge_pages() == "madvise":  # with "always" every large mapping gets them anyway
+        assert faults("plain") > 10 * advised
+
+
+def test_huge_page_advice_covers_whole_huge_pages_only(monkeypatch) -> None:
+    huge = allocator.HUGE_PAGE
+    assert allocator.advise_huge_pages(huge + 4096, huge) is False  # no whole huge page inside
+    if platform.system() == "Linux":
+        buffer = torch.empty(3 * huge, dtype=torch.uint8)
+        assert allocator.advise_huge_pages(buffer.data_ptr(), buffer.numel()) is True
+    monkeypatch.setattr(allocator.platform, "system", lambda: "Darwin")
+    assert allocator.advise_huge_pages(0, 4 * huge) is False
+
+
 def test_keep_freed_memory_passes_the_setting_on_and_respects_the_users() -> None:
     if platform.libc_ver()[0] == "glibc":
         environ: dict[str, str] = {"HOME": "/x"}

@@ -29,7 +29,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keypoints", type=int, default=2048)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rows", type=int, default=12)
+    parser.add_argument("--glibc-defaults", action="store_true",
+                        help="leave glibc's malloc as it is (the imp commands keep freed memory)")
     args = parser.parse_args(argv)
+    if not args.glibc_defaults:
+        from impcli.allocator import keep_freed_memory
+
+        keep_freed_memory()
 
     import cv2
     import torch
@@ -60,15 +66,32 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.mode} at {args.keypoints} keypoints, {args.threads} threads: "
           f"median {statistics.median(times):.3f} s of {', '.join(f'{t:.3f}' for t in times)}")
     print("keypoints per block:", ", ".join(f"{n0} x {n1}" for n0, n1 in blocks))
-    with profile() as prof:
+    with profile(record_shapes=True) as prof:
         matcher.match_features(f0, f1)
     events = prof.key_averages()
     print(events.table(sort_by="self_cpu_time_total", row_limit=args.rows))
     flops = attention_flops(blocks, matcher.model.config.descriptor_dim)
-    bmm_s = sum(e.self_cpu_time_total for e in events if e.key == "aten::bmm") / 1e6
-    print(f"attention products: {flops / 1e9:.1f} GFLOP; aten::bmm {bmm_s * 1e3:.0f} ms "
-          f"({flops / max(bmm_s, 1e-9) / 1e9:.0f} GFLOP/s, if bmm carries them all)")
+    products_s, vectors_s = bmm_seconds(prof.key_averages(group_by_input_shape=True))
+    print(f"attention products: {flops / 1e9:.1f} GFLOP in {products_s * 1e3:.0f} ms of aten::bmm "
+          f"({flops / max(products_s, 1e-9) / 1e9:.0f} GFLOP/s); Sinkhorn's matrix-vector products "
+          f"{vectors_s * 1e3:.0f} ms")
     return 0
+
+
+def bmm_seconds(events) -> tuple[float, float]:
+    """Self time of aten::bmm (events grouped by input shape): matrix by matrix (the attention
+    products), and matrix by vector (Sinkhorn's, whose second factor is (B, n, 1))."""
+    products = vectors = 0.0
+    for event in events:
+        if event.key != "aten::bmm":
+            continue
+        shapes = event.input_shapes
+        by_vector = len(shapes) > 1 and len(shapes[1]) == 3 and shapes[1][-1] == 1
+        if by_vector:
+            vectors += event.self_cpu_time_total / 1e6
+        else:
+            products += event.self_cpu_time_total / 1e6
+    return products, vectors
 
 
 if __name__ == "__main__":

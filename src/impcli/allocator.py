@@ -1,6 +1,8 @@
-"""How the C allocator treats freed memory: one process-wide setting, made by the CLI.
+"""How the C allocator and the kernel treat large blocks of memory.
 
-No heavy imports here: the CLI applies it before any command's own imports.
+`keep_freed_memory` is one process-wide setting, made by the CLI; `advise_huge_pages` is
+advice for one buffer, which the matcher's scratch memory takes. No heavy imports here: the
+CLI applies the first before any command's own imports.
 """
 
 from __future__ import annotations
@@ -43,3 +45,35 @@ def keep_freed_memory(environ: MutableMapping[str, str] = os.environ) -> bool:
     # Worker processes (imp batch --workers, data builders) read these when they start.
     environ.update(MALLOC_VARIABLES)
     return True
+
+
+#: madvise(2) advice (linux/mman.h): back this range with transparent huge pages.
+MADV_HUGEPAGE = 14
+#: x86-64's and arm64's transparent huge page, and the base page.
+HUGE_PAGE, PAGE = 2 * 2**20, 4096
+
+
+def advise_huge_pages(address: int, length: int) -> bool:
+    """Ask Linux to back the 2 MB-aligned part of [address, address + length) with huge pages.
+
+    Meant for a large buffer that is about to be written for the first time. A fresh 64 MB
+    buffer is 16,384 small pages, each faulted in on first touch; on this project's virtual
+    machines that made a matching call's first attention matrix take 25 ms instead of 9
+    (README, Speed). With the advice it is 32 faults. It changes no value and holds no memory
+    after the buffer is freed (unlike `keep_freed_memory`), so a library may give it.
+
+    Where transparent huge pages are "always", memory is backed so already; where they are
+    "never", the advice is ignored. Returns False (and does nothing) off Linux, for a range
+    with no whole huge page in it, or when the call fails.
+    """
+    start = -(-address // HUGE_PAGE) * HUGE_PAGE
+    end = (address + length) // HUGE_PAGE * HUGE_PAGE
+    if end <= start or platform.system() != "Linux":
+        return False
+    try:
+        madvise = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return False
+    madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    madvise.restype = ctypes.c_int
+    return madvise(start, end - start, MADV_HUGEPAGE) == 0

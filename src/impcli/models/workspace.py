@@ -7,6 +7,11 @@ one, longer than the softmax over it; at 2k keypoints each block makes four atte
 named slot, sized by its first, largest request: EIMP's pooling only ever shrinks the sets
 after that, so later blocks get views of the same memory.
 
+Each new buffer on the CPU is advised to huge pages before its first touch
+(`impcli.allocator.advise_huge_pages`): without that, the page faults of a fresh 64 MB
+matrix cost about as much again as the product that first writes it, on every call, unless
+the process keeps freed memory (the CLI does; a library user's process need not).
+
 The caller makes one per call (`pipeline.iterative.run_loop` does) and drops it after: the
 network itself keeps nothing between calls. A tensor taken from a slot is valid until the
 slot is taken again.
@@ -17,6 +22,8 @@ from __future__ import annotations
 import math
 
 import torch
+
+from ..allocator import advise_huge_pages
 
 
 class Workspace:
@@ -33,6 +40,8 @@ class Workspace:
         if buffer is None or buffer.numel() < nbytes or buffer.device != torch.device(device):
             # Bytes, so that one slot serves any dtype (views start at the allocation, which is aligned).
             buffer = self._slots[slot] = torch.empty(nbytes, dtype=torch.uint8, device=device)
+            if buffer.device.type == "cpu":
+                advise_huge_pages(buffer.data_ptr(), nbytes)
         return buffer[:nbytes].view(dtype).view(shape)
 
     def nbytes(self) -> int:
