@@ -21,8 +21,8 @@ from impcli import ImpError, Matcher
 from impcli import allocator, devices
 from impcli.evaluation.benchmark import top_n
 from impcli.models import sinkhorn as sk
-from impcli.models.imp import (IMP, IMPConfig, KeyScores, _softmax_in_place, fused_key_scores, fused_key_scores_pay,
-                               load_model, save_model)
+from impcli.models.imp import (IMP, IMPConfig, KeyScores, _softmax_in_place, aligned, fused_key_scores,
+                               fused_key_scores_pay, load_model, save_model)
 from impcli.models.pooling import received_attention
 from impcli.models.sinkhorn import (column_argmax, log_optimal_transport, log_sinkhorn, mutual_matches,
                                     scaling_sinkhorn, sinkhorn)
@@ -150,6 +150,24 @@ def one_block_inputs(seed: int, n: int, m: int) -> tuple[IMP, torch.Tensor, torc
 
 
 @torch.no_grad()
+def test_formed_matrices_are_stored_in_aligned_rows_with_the_same_values() -> None:
+    torch.manual_seed(0)
+    model = IMP(IMPConfig())
+    q, k = torch.randn(1, 4, 45, 32), torch.randn(1, 4, 61, 32)
+    prob = model.blocks[0].self_attention.attention.probabilities(q, k)
+    assert prob.shape == (1, 4, 45, 61) and prob.stride(2) == aligned(61) == 64  # 61 keys, rows of 64
+    want = ((q / math.sqrt(32)) @ k.transpose(-1, -2)).softmax(-1)
+    assert torch.allclose(prob, want, rtol=1e-6, atol=1e-8)
+    assert torch.allclose(received_attention(prob, fast=True), received_attention(want), rtol=1e-6)
+    assignment = model.assignments[0]
+    f0, f1 = torch.randn(1, 45, 128), torch.randn(1, 61, 128)
+    couplings = assignment.couplings(f0, f1)
+    assert couplings.shape == (1, 46, 62) and couplings.stride(1) == aligned(62) == 64
+    assert torch.allclose(couplings[:, :45, :61], assignment.scores(f0, f1), rtol=1e-6, atol=1e-6)
+    assert bool((couplings[:, 45, :] == assignment.dustbin).all() and (couplings[:, :, 61] == assignment.dustbin).all())
+
+
+@torch.no_grad()
 def test_fused_and_buffered_attention_give_the_reference_block() -> None:
     model, x0, x1 = one_block_inputs(0, 90, 70)
     ref0, ref1, ref_att = model.block(0, x0, x1, fast=False)
@@ -166,8 +184,10 @@ def test_fused_and_buffered_attention_give_the_reference_block() -> None:
     first = workspace.take("attention0", (1, 4, 90, 90), torch.float32, x0.device).data_ptr()
     assert workspace.take("attention0", (1, 4, 60, 50), torch.float32, x0.device).data_ptr() == first
     assert workspace.take("attention0", (1, 30, 50), torch.float64, x0.device).data_ptr() == first
-    # Each slot holds its largest matrix: image 0's self (90 x 90), image 1's cross (70 x 90), 4 heads.
-    assert workspace.nbytes() == 4 * 4 * (90 * 90 + 70 * 90)
+    # Each slot holds its largest matrix: image 0's self (90 x 90), image 1's cross (70 x 90), 4 heads,
+    # in rows padded to 96 entries (`aligned`).
+    assert aligned(90) == 96 and aligned(96) == 96
+    assert workspace.nbytes() == 4 * 4 * (90 * 96 + 70 * 96)
     # The probabilities themselves are still there for whoever asks.
     assert ref_att.self0.shape == (1, 4, 90, 90)
     assert torch.allclose(model.block(0, x0, x1)[2].cross0, ref_att.cross0, atol=1e-6)

@@ -150,6 +150,22 @@ def _softmax_in_place(logits: torch.Tensor) -> torch.Tensor:
     return logits
 
 
+#: Rows of the large matrices the fast path forms start on a multiple of this many entries.
+ROW_ALIGNMENT = 8
+
+
+def aligned(columns: int) -> int:
+    """The row length (at least `columns`, a multiple of ROW_ALIGNMENT) a formed matrix is stored with.
+
+    A matrix product whose output rows are not 32-byte aligned ran at about half speed with
+    torch's CPU BLAS (2 cores, AVX2: q k^T at 1694 x 1694 keypoints 19.7 ms, at 1712 x 1712
+    8.0 ms), and EIMP's pooling leaves sets of any size. So such matrices are written into rows
+    padded to the next multiple of 8 and handed on as views of their first `columns` entries;
+    the padding holds nothing anyone reads. The values are the same, bit for bit.
+    """
+    return -(-columns // ROW_ALIGNMENT) * ROW_ALIGNMENT
+
+
 class Attention(nn.Module):
     """Multi-head attention probabilities softmax(q k^T / sqrt(d)), returned, not hidden."""
 
@@ -169,16 +185,23 @@ class Attention(nn.Module):
 
     def probabilities(self, q: torch.Tensor, k: torch.Tensor, fast: bool = True,
                       out: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, H, N, D/H), (B, H, M, D/H) -> probabilities (B, H, N, M), written into `out` if
-        given (fast inference only)."""
+        """(B, H, N, D/H), (B, H, M, D/H) -> probabilities (B, H, N, M).
+
+        Fast inference: a view of rows `aligned(M)` long, written into `out` if given (shape
+        (B, H, N, aligned(M)))."""
         if torch.is_grad_enabled():
             return ((q / math.sqrt(q.shape[-1])) @ k.transpose(-1, -2)).softmax(-1)
         # Inference: softmax in place, one N x M buffer instead of three (1 GB each at 8k points).
         if fast:
             scaled = q / math.sqrt(q.shape[-1])
-            if out is None:
-                return _softmax_in_place(scaled @ k.transpose(-1, -2))
-            return _softmax_in_place(torch.matmul(scaled, k.transpose(-1, -2), out=out))
+            keys = k.shape[2]
+            columns = aligned(keys)
+            if columns != keys:  # zero keys in the padding, whose logits are then set to -inf
+                k = torch.cat([k, k.new_zeros(*k.shape[:2], columns - keys, k.shape[3])], 2)
+            logits = scaled @ k.transpose(-1, -2) if out is None else torch.matmul(scaled, k.transpose(-1, -2), out=out)
+            if columns != keys:
+                logits[..., keys:] = -math.inf
+            return _softmax_in_place(logits)[..., :keys]
         logits = (q / math.sqrt(q.shape[-1])) @ k.transpose(-1, -2)
         logits -= logits.amax(-1, keepdim=True)
         logits.exp_()
@@ -199,11 +222,22 @@ def received_attention(prob: torch.Tensor, fast: bool = False) -> torch.Tensor:
     scores agree to ~1e-6 of themselves).
     """
     h, queries, keys = prob.shape[1:]
-    if fast and prob.dtype == torch.float32 and prob[0].is_contiguous():
-        score = torch.mv(prob[0].view(h * queries, keys).t(), prob.new_ones(h * queries))
+    rows = _rows_of(prob[0])
+    if fast and prob.dtype == torch.float32 and rows is not None:
+        score = torch.mv(rows.t(), prob.new_ones(h * queries))
     else:
         score = prob[0].mean(dim=(0, 1), dtype=torch.float32)
     return score / score.sum().clamp_min(1e-12)
+
+
+def _rows_of(matrices: torch.Tensor) -> torch.Tensor | None:
+    """(H, N, M) matrices stored as H * N rows one stride apart (contiguous, or the padded rows of
+    `aligned`) as one (H * N, M) view; None if they are not."""
+    h, n, m = matrices.shape
+    row = matrices.stride(1)
+    if matrices.stride(2) != 1 or row < m or matrices.stride(0) != n * row:
+        return None
+    return matrices.as_strided((h * n, m), (row, 1))
 
 
 class KeyScores:
@@ -374,8 +408,8 @@ class SharedAttention(nn.Module):
         out0 = out1 = None
         if workspace is not None and fast and not torch.is_grad_enabled():
             b, h = q0.shape[:2]
-            out0 = workspace.take("attention0", (b, h, q0.shape[2], k0.shape[2]), q0.dtype, q0.device)
-            out1 = workspace.take("attention1", (b, h, q1.shape[2], k1.shape[2]), q1.dtype, q1.device)
+            out0 = workspace.take("attention0", (b, h, q0.shape[2], aligned(k0.shape[2])), q0.dtype, q0.device)
+            out1 = workspace.take("attention1", (b, h, q1.shape[2], aligned(k1.shape[2])), q1.dtype, q1.device)
         a0 = self.attention.probabilities(q0, k0, fast, out0)
         a1 = self.attention.probabilities(q1, k1, fast, out1)
         for message_pass in self.passes:
@@ -473,11 +507,13 @@ class MatchAssignment(nn.Module):
     def couplings(self, x0: torch.Tensor, x1: torch.Tensor, workspace: Workspace | None = None) -> torch.Tensor:
         """`scores` with the dustbin row and column, (B, m+1, n+1), made in place: the product is
         written straight into the bordered matrix instead of being copied there (inference),
-        in the workspace's slot "assignment" if one is given."""
+        in the workspace's slot "assignment" if one is given. The rows are `aligned(n + 1)`
+        long, and the result is a view of their first n + 1 entries."""
         f0, f1 = self.proj(x0), self.proj(x1)
         (b, m, d), n = f0.shape, f1.shape[1]
-        shape = (b, m + 1, n + 1)
-        out = f0.new_empty(shape) if workspace is None else workspace.take("assignment", shape, f0.dtype, f0.device)
+        shape = (b, m + 1, aligned(n + 1))
+        padded = f0.new_empty(shape) if workspace is None else workspace.take("assignment", shape, f0.dtype, f0.device)
+        out = padded[:, :, :n + 1]
         torch.matmul(f0 / math.sqrt(d), f1.transpose(1, 2), out=out[:, :m, :n])
         out[:, m, :] = self.dustbin
         out[:, :m, n] = self.dustbin
