@@ -63,6 +63,11 @@ def test_scaling_sinkhorn_matches_the_log_domain(m: int, n: int, dustbin: float)
     assert float((fast - reference)[significant].abs().max()) < 2e-5
     # The same matches come out.
     assert torch.equal(mutual_matches(fast, 0.2)[0], mutual_matches(reference, 0.2)[0])
+    # The matcher's kernel (float32 sums, pipeline.iterative.SINKHORN_KERNEL): within 5e-5 of the
+    # truth in log probability (a few times the float32 log domain's error), the same matches.
+    single = scaling_sinkhorn(c, 10, accumulate=torch.float32)
+    assert single is not None and float((single.double() - truth)[significant].abs().max()) < 5e-5
+    assert torch.equal(mutual_matches(single, 0.2)[0], mutual_matches(reference, 0.2)[0])
 
 
 @torch.no_grad()

@@ -110,7 +110,8 @@ def scaling_sinkhorn(couplings: torch.Tensor, iterations: int, *, workspace: Wor
     # 2k-8k terms in order and loses ~1e-6 of each sum, ~2e-5 over ten iterations, twice what
     # log_sinkhorn's float32 loses; in float64 the iterates stay within ~3e-6 of a float64
     # log_sinkhorn. accumulate=float32 halves the memory read per product (at 2k, 24 ms
-    # against 49 ms) for callers whose scores carry less precision than that (bf16 blocks).
+    # against 49 ms) and stays within ~4e-5 in log probability; the matcher takes it
+    # (pipeline.iterative.SINKHORN_KERNEL), as it changed no match on the development sets.
     shape = couplings.shape
     kernel = (torch.empty(shape, dtype=accumulate, device=couplings.device) if workspace is None
               else workspace.take("sinkhorn", shape, accumulate, couplings.device))

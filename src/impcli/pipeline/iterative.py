@@ -50,6 +50,13 @@ def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, n
     return pairs.cpu().numpy().astype(np.int64), scores0[0, idx0].cpu().numpy().astype(np.float32)
 
 
+#: The type of the fast Sinkhorn's kernel and sums in matching (`models.sinkhorn.scaling_sinkhorn`).
+#: float32 reads half the memory of float64 per matrix-vector product; on the five development
+#: sets every one of 204 results (pairs x IMP / EIMP, RootSIFT) came out as with float64 sums:
+#: the same matches, correct matches, blocks and pose error (README, Speed).
+SINKHORN_KERNEL = torch.float32
+
+
 def pose_guided_matches(
     log_assignment: torch.Tensor,
     kpts0: torch.Tensor,
@@ -60,7 +67,7 @@ def pose_guided_matches(
     renormalize: int = 0,
     fast: bool = True,
     workspace: Workspace | None = None,
-    accumulate: torch.dtype = torch.float64,
+    accumulate: torch.dtype = SINKHORN_KERNEL,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero the assignment where the Sampson distance under F exceeds threshold_px, match again.
 
@@ -141,14 +148,13 @@ def run_loop(
 
     precision: what the blocks run in (default: opts.precision resolved for the device). Under
     bf16 only the blocks autocast; the assignment scores, Sinkhorn, pooling's scores and the
-    poses stay float32, and Sinkhorn's kernel is float32 too (float64 under fp32 blocks: more
-    precision than bf16 scores carry costs twice the memory traffic).
+    poses stay float32. Sinkhorn's kernel is SINKHORN_KERNEL under either.
     """
     device = next(model.parameters()).device
     cfg = model.config
     fast = opts.kernels != "reference"
     precision = precision or resolve_precision(opts.precision, device)
-    accumulate = torch.float64 if precision == torch.float32 else torch.float32
+    accumulate = SINKHORN_KERNEL
     theta_m = opts.theta_m(cfg.match_threshold)
     num_blocks = min(opts.num_blocks or cfg.num_blocks, cfg.num_blocks)
     images = _Images(feats0, feats1, K0, K1)
