@@ -374,6 +374,36 @@ def test_huge_page_advice_covers_whole_huge_pages_only(monkeypatch) -> None:
     assert allocator.advise_huge_pages(0, 4 * huge) is False
 
 
+FIRST_MATCH_FAULTS_SCRIPT = """
+import ctypes, resource, sys
+from impcli import Matcher, allocator
+assert allocator.keep_freed_memory()
+if sys.argv[1] == "arena-per-thread":
+    ctypes.CDLL(None).mallopt(allocator.M_ARENA_MAX, 8)  # glibc's default for 2 cores
+matcher = Matcher(mode="eimp", max_keypoints=1024, resize=640, threads=2)
+f0, f1 = matcher.extract_pair(sys.argv[2], sys.argv[3])  # in two threads, side by side
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+matcher.match_features(f0, f1)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
+def test_the_first_match_reuses_what_the_extraction_threads_freed(herzjesu) -> None:
+    """One arena: the memory the extraction threads freed serves the matcher in the main thread
+    (measured here: about 400 new pages against 4,500-6,800 with an arena per thread)."""
+    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
+    env.pop("GLIBC_TUNABLES", None)
+
+    def faults(mode: str) -> int:
+        out = subprocess.run([sys.executable, "-c", FIRST_MATCH_FAULTS_SCRIPT, mode, *map(str, herzjesu)], env=env,
+                             capture_output=True, text=True, check=True)
+        return int(out.stdout.split()[-1])
+
+    shared, separate = faults("one-arena"), faults("arena-per-thread")
+    assert shared * 5 < separate
+
+
 def test_keep_freed_memory_passes_the_setting_on_and_respects_the_users() -> None:
     if platform.libc_ver()[0] == "glibc":
         environ: dict[str, str] = {"HOME": "/x"}

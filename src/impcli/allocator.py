@@ -13,10 +13,10 @@ import platform
 from collections.abc import MutableMapping
 
 #: glibc's mallopt parameters (malloc.h), and what `keep_freed_memory` sets them to.
-M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+M_TRIM_THRESHOLD, M_MMAP_MAX, M_ARENA_MAX = -1, -4, -8
 TRIM_THRESHOLD = 2**31 - 1
 #: The same settings as environment variables, which processes started later read at start-up.
-MALLOC_VARIABLES = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(TRIM_THRESHOLD)}
+MALLOC_VARIABLES = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(TRIM_THRESHOLD), "MALLOC_ARENA_MAX": "1"}
 
 
 def keep_freed_memory(environ: MutableMapping[str, str] = os.environ) -> bool:
@@ -27,7 +27,11 @@ def keep_freed_memory(environ: MutableMapping[str, str] = os.environ) -> bool:
     extraction allocates maps of 46-92 MB one after another; on this project's 2-core virtual
     machine those faults took about a third of its time (README, Speed). With mapping off and a
     2 GB trim threshold, freed blocks stay in the heap and are reused; the price is that the
-    process keeps about its peak memory until it ends. The CLI calls this once per command.
+    process keeps about its peak memory until it ends. One arena for all threads, so that what
+    the extraction threads free is reused by the matcher in the main thread: with an arena per
+    thread, `imp match`'s first block took 0.34-0.36 s after both images were extracted side by
+    side against 0.25-0.27 s with one arena, the difference being first touches of the main
+    thread's own heap. The CLI calls this once per command.
 
     Does nothing and returns False off glibc, or where the user has tuned malloc already (a
     MALLOC_ variable of `MALLOC_VARIABLES` or GLIBC_TUNABLES set): the user has chosen.
@@ -40,7 +44,7 @@ def keep_freed_memory(environ: MutableMapping[str, str] = os.environ) -> bool:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):
         return False
-    if not (mallopt(M_MMAP_MAX, 0) and mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD)):
+    if not (mallopt(M_MMAP_MAX, 0) and mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD) and mallopt(M_ARENA_MAX, 1)):
         return False
     # Worker processes (imp batch --workers, data builders) read these when they start.
     environ.update(MALLOC_VARIABLES)
