@@ -540,3 +540,18 @@ def test_bench_on_cuda_without_a_gpu_says_so(herzjesu, random_weights) -> None:
                                       "1", "--weights", str(random_weights), "--extractors", "none", "--device", "cuda"])
     assert result.exit_code == 1
     assert "cuda" in result.output.lower() and "Traceback" not in result.output
+
+
+def test_the_products_tool_times_each_size_with_and_without_padding(capsys) -> None:
+    from conftest import load_tool
+
+    tool = load_tool("time_products")
+    calls: list[str] = []
+    times = tool.median_ms({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, runs=3)
+    assert calls == ["a", "b"] + ["a", "b"] * 3 and set(times) == {"a", "b"}  # a warm-up, then interleaved
+    assert tool.main(["--runs", "1", "--threads", "1"]) == 0
+    *rows, fresh = capsys.readouterr().out.strip().splitlines()[1:]
+    assert [row.split()[:3] for row in rows] == [["1694", "x", "1694"], ["1712", "x", "1712"], ["1694", "x", "1602"],
+                                                 ["1370", "x", "1207"], ["2048", "x", "2048"]]
+    assert all(row.count(" ms") == 3 for row in rows)
+    assert fresh.startswith("2048 x 2048 q k^T into fresh memory:") and fresh.count(" ms") == 2

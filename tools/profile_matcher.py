@@ -1,12 +1,18 @@
 """Where the matcher's time goes: torch.profiler over one pair, with the arithmetic of its attention.
 
-    python tools/profile_matcher.py [--mode eimp] [--keypoints 2048] [--threads 2] [--rows 12]
+    python tools/profile_matcher.py [--mode eimp] [--keypoints 2048] [--threads 2] [--rows 12] [--glibc-defaults]
 
 The pair is `imp bench`'s (the bundled example pair enlarged 1.5x, the top-N keypoints by
 score). It prints the per-block keypoint counts and times of three warm runs, the operators
 that took the most time in a fourth, profiled, run, and the floating-point operations of the
 attention products (q k^T once per layer and image, A v once per message pass), so that the
-time of the batched products can be read as a rate. Run it on a quiet machine.
+time of the batched products can be read as a rate (the matrix-vector products of Sinkhorn,
+also `aten::bmm`, counted apart). Run it on a quiet machine.
+
+Like the `imp` commands, it first has glibc keep freed memory for reuse
+(`impcli.allocator.keep_freed_memory`; `--glibc-defaults` leaves malloc as it is), so that the
+page faults of memory a process touches for the first time are not read as the time of the
+operator that happens to touch it.
 """
 
 from __future__ import annotations

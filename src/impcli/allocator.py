@@ -62,8 +62,9 @@ def advise_huge_pages(address: int, length: int) -> bool:
 
     Meant for a large buffer that is about to be written for the first time. A fresh 64 MB
     buffer is 16,384 small pages, each faulted in on first touch; on this project's virtual
-    machines that made a matching call's first attention matrix take 25 ms instead of 9
-    (README, Speed). With the advice it is 32 huge-page faults. It changes no value and holds no memory
+    machines a 2048 x 2048 q k^T into such a buffer took 31 ms, against 13 ms with this advice
+    and 9 ms into memory already touched (`tools/time_products.py`; README, Speed). With the
+    advice it is 32 huge-page faults. It changes no value and holds no memory
     after the buffer is freed (unlike `keep_freed_memory`), so a library may give it.
 
     Where transparent huge pages are "always", memory is backed so already; where they are
