@@ -349,7 +349,7 @@ def transparent_huge_pages() -> str | None:
 
 @pytest.mark.skipif(transparent_huge_pages() not in ("always", "madvise"), reason="no transparent huge pages")
 def test_workspace_memory_is_faulted_in_huge_pages() -> None:
-    """A new 64 MB slot, filled: 16,384 small-page faults without the advice, a few dozen with it."""
+    """A new 64 MB slot, filled: about 16,400 page faults without the advice, about 600 with it."""
     env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
     env.pop("GLIBC_TUNABLES", None)  # glibc's own defaults: a fresh mapping for the buffer
 
@@ -391,7 +391,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
 def test_the_first_match_reuses_what_the_extraction_threads_freed(herzjesu) -> None:
     """One arena: the memory the extraction threads freed serves the matcher in the main thread
-    (measured here: about 400 new pages against 4,500-6,800 with an arena per thread)."""
+    (measured on the AMD machine: about 400 new pages against 5,900-6,500 with an arena per thread)."""
     env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
     env.pop("GLIBC_TUNABLES", None)
 

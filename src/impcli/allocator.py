@@ -53,8 +53,8 @@ def keep_freed_memory(environ: MutableMapping[str, str] = os.environ) -> bool:
 
 #: madvise(2) advice (linux/mman.h): back this range with transparent huge pages.
 MADV_HUGEPAGE = 14
-#: x86-64's and arm64's transparent huge page, and the base page.
-HUGE_PAGE, PAGE = 2 * 2**20, 4096
+#: A transparent huge page on x86-64 (and on arm64 with 4 KB base pages).
+HUGE_PAGE = 2 * 2**20
 
 
 def advise_huge_pages(address: int, length: int) -> bool:
@@ -76,7 +76,7 @@ def advise_huge_pages(address: int, length: int) -> bool:
     if end <= start or platform.system() != "Linux":
         return False
     try:
-        madvise = ctypes.CDLL(None, use_errno=True).madvise
+        madvise = ctypes.CDLL(None).madvise
     except (OSError, AttributeError):
         return False
     madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
