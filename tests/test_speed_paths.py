@@ -312,18 +312,19 @@ print(faults() - before)
 """
 
 
+def faults_in_fresh_process(script: str, *args: str) -> int:
+    """The page-fault count a script prints, run in a new Python process on glibc's own malloc
+    settings (none of the MALLOC_ variables `keep_freed_memory` passes on, no GLIBC_TUNABLES)."""
+    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
+    env.pop("GLIBC_TUNABLES", None)
+    out = subprocess.run([sys.executable, "-c", script, *args], env=env, capture_output=True, text=True, check=True)
+    return int(out.stdout.split()[-1])
+
+
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
 def test_kept_memory_is_reused_without_page_faults() -> None:
     """A freed 200 MB block comes back for the next one instead of fresh pages, each faulted in."""
-    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
-    env.pop("GLIBC_TUNABLES", None)
-
-    def faults(mode: str) -> int:
-        out = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, mode], env=env, capture_output=True, text=True,
-                             check=True)
-        return int(out.stdout.split()[-1])
-
-    default, kept = faults("default"), faults("keep")
+    default, kept = faults_in_fresh_process(FAULTS_SCRIPT, "default"), faults_in_fresh_process(FAULTS_SCRIPT, "keep")
     assert default >= 50 and kept * 10 < default
 
 
@@ -350,18 +351,10 @@ def transparent_huge_pages() -> str | None:
 @pytest.mark.skipif(transparent_huge_pages() not in ("always", "madvise"), reason="no transparent huge pages")
 def test_workspace_memory_is_faulted_in_huge_pages() -> None:
     """A new 64 MB slot, filled: about 16,400 page faults without the advice, about 600 with it."""
-    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
-    env.pop("GLIBC_TUNABLES", None)  # glibc's own defaults: a fresh mapping for the buffer
-
-    def faults(mode: str) -> int:
-        out = subprocess.run([sys.executable, "-c", HUGE_PAGES_SCRIPT, mode], env=env, capture_output=True,
-                             text=True, check=True)
-        return int(out.stdout.split()[-1])
-
-    advised = faults("advised")
+    advised = faults_in_fresh_process(HUGE_PAGES_SCRIPT, "advised")  # glibc's defaults: a fresh mapping
     assert advised < 1000
     if transparent_huge_pages() == "madvise":  # with "always" every large mapping gets them anyway
-        assert faults("plain") > 10 * advised
+        assert faults_in_fresh_process(HUGE_PAGES_SCRIPT, "plain") > 10 * advised
 
 
 def test_huge_page_advice_covers_whole_huge_pages_only(monkeypatch) -> None:
@@ -392,15 +385,9 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 def test_the_first_match_reuses_what_the_extraction_threads_freed(herzjesu) -> None:
     """One arena: the memory the extraction threads freed serves the matcher in the main thread
     (measured on the AMD machine: about 400 new pages against 5,900-6,500 with an arena per thread)."""
-    env = {name: value for name, value in os.environ.items() if name not in allocator.MALLOC_VARIABLES}
-    env.pop("GLIBC_TUNABLES", None)
-
-    def faults(mode: str) -> int:
-        out = subprocess.run([sys.executable, "-c", FIRST_MATCH_FAULTS_SCRIPT, mode, *map(str, herzjesu)], env=env,
-                             capture_output=True, text=True, check=True)
-        return int(out.stdout.split()[-1])
-
-    shared, separate = faults("one-arena"), faults("arena-per-thread")
+    images = [str(path) for path in herzjesu]
+    shared = faults_in_fresh_process(FIRST_MATCH_FAULTS_SCRIPT, "one-arena", *images)
+    separate = faults_in_fresh_process(FIRST_MATCH_FAULTS_SCRIPT, "arena-per-thread", *images)
     assert shared * 5 < separate
 
 

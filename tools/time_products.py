@@ -14,7 +14,6 @@ runs; run it on a quiet machine.
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 from typing import Callable
