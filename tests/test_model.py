@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -140,6 +142,23 @@ def test_pooling_keeps_candidates_and_small_sets() -> None:
     # Sets of at most min_keypoints are never pruned.
     small0, small1 = adaptive_pooling(log_p, att, threshold=0.2, min_keypoints=500)
     assert len(small0) == n0 and len(small1) == n1
+
+
+def test_loading_weights_does_not_import_the_compiler_stack(tmp_path) -> None:
+    """`load_weights` checks a file's shapes on a network built on the meta device. An op there
+    without a meta kernel of its own (nn.init.eye_ was one) makes torch import its compiler stack
+    (torch._dynamo) for a decomposition: 1.7 s of every command that loads a matcher."""
+    path = tmp_path / "w.pt"
+    save_model(IMP(IMPConfig(num_blocks=2)), path)
+    code = ("import sys, torch; before = 'torch._dynamo' in sys.modules; "
+            "from impcli.models.imp import load_weights; load_weights(sys.argv[1]); "
+            "print(before, 'torch._dynamo' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    before, after = done.stdout.split()
+    if before == "True":
+        pytest.skip("this torch imports torch._dynamo on import")
+    assert after == "False"
 
 
 def test_weights_roundtrip_and_clear_errors(tmp_path) -> None:

@@ -497,8 +497,13 @@ class MatchAssignment(nn.Module):
         super().__init__()
         self.proj = nn.Linear(dim, dim)
         self.dustbin = nn.Parameter(torch.tensor(1.0))
-        # Identity projection: with zero residuals the head is plain descriptor matching.
-        nn.init.eye_(self.proj.weight)
+        # Identity projection: with zero residuals the head is plain descriptor matching. Set as
+        # zeros and a unit diagonal rather than with nn.init.eye_: on the meta device, where
+        # `load_weights` builds a network to check a file's shapes, eye_ has no kernel of its
+        # own and imports torch's compiler stack for a decomposition (1.7 s of every command).
+        nn.init.zeros_(self.proj.weight)
+        with torch.no_grad():
+            self.proj.weight.diagonal().fill_(1.0)
         nn.init.zeros_(self.proj.bias)
 
     def scores(self, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
