@@ -207,6 +207,23 @@ def test_python_dash_m_impcli_is_the_imp_command():
     assert bad.returncode == 2 and "No such command" in bad.stderr
 
 
+def test_the_imp_script_writes_everything_and_ends_with_objects_frozen(tmp_path, weights_env, herzjesu):
+    """`main` (the `imp` script) has the process end without the collector's final passes over
+    torch's objects: they are frozen by then. The result file is whole and the status 0."""
+    out = tmp_path / "res.json"
+    code = ("import atexit, gc, sys; "
+            # Registered before main's own handler, so it runs after it (handlers run last-in first-out).
+            "atexit.register(lambda: print('frozen at exit:', gc.get_freeze_count(), flush=True)); "
+            "from impcli.cli.main import main; sys.argv = ['imp', *sys.argv[1:]]; main()")
+    done = subprocess.run([sys.executable, "-c", code, "match", *map(str, herzjesu), "--out", str(out), "--quiet",
+                           *FAST_OPTIONS], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    frozen = int(done.stdout.rsplit("frozen at exit:", 1)[1])
+    assert frozen > 10_000  # torch's objects, at least
+    data = json.loads(out.read_text())
+    assert data["num_matches"] == len(data["matches"]) > 0
+
+
 def test_info_reports_versions_and_weights(weights_env, monkeypatch, tmp_path):
     monkeypatch.setenv("IMPCLI_SUPERPOINT_WEIGHTS", str(tmp_path / "absent.pth"))
     result = run(["info", "--json"])

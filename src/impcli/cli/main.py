@@ -7,6 +7,9 @@ library) inside their functions, so that `imp --version` and `imp --help` stay f
 
 from __future__ import annotations
 
+import atexit
+import gc
+
 import click
 
 from .. import __version__
@@ -72,3 +75,26 @@ cli.add_command(validate_command)
 cli.add_command(average_command)
 cli.add_command(bench)
 cli.add_command(info)
+
+
+def main() -> None:
+    """The `imp` script and `python -m impcli`: `cli` in a process of its own.
+
+    Such a process ends without the cyclic collector's last passes over everything torch
+    created (`_end_without_final_collection`).
+    """
+    atexit.register(_end_without_final_collection)
+    cli(prog_name="imp")
+
+
+def _end_without_final_collection() -> None:
+    """Collect the garbage once more (its finalizers run), then freeze what is left.
+
+    At interpreter shutdown the collector passes over every tracked object again, after the
+    exit handlers: with torch imported that is about 180,000 objects, and a bare `import torch`
+    took 0.45 s to exit against 0.2 s this way (0.13 s with nothing collected first; AMD, 2
+    cores). What is left is reachable: module teardown still releases it by reference counting,
+    and what sits in cycles goes with the process.
+    """
+    gc.collect()
+    gc.freeze()
