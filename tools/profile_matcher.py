@@ -7,7 +7,8 @@ score). It prints the per-block keypoint counts and times of three warm runs, th
 that took the most time in a fourth, profiled, run, and the floating-point operations of the
 attention products (q k^T once per layer and image, A v once per message pass), so that the
 time of the batched products can be read as a rate (the matrix-vector products of Sinkhorn,
-also `aten::bmm`, counted apart). Run it on a quiet machine.
+also `aten::bmm`, counted apart), and the profiler's own count of all the products' operations
+(a floor for the pair at a given rate). Run it on a quiet machine.
 
 Like the `imp` commands, it first has glibc keep freed memory for reuse
 (`impcli.allocator.keep_freed_memory`; `--glibc-defaults` leaves malloc as it is), so that the
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.mode} at {args.keypoints} keypoints, {args.threads} threads: "
           f"median {statistics.median(times):.3f} s of {', '.join(f'{t:.3f}' for t in times)}")
     print("keypoints per block:", ", ".join(f"{n0} x {n1}" for n0, n1 in blocks))
-    with profile(record_shapes=True) as prof:
+    with profile(record_shapes=True, with_flops=True) as prof:
         matcher.match_features(f0, f1)
     events = prof.key_averages()
     print(events.table(sort_by="self_cpu_time_total", row_limit=args.rows))
@@ -81,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"attention products: {flops / 1e9:.1f} GFLOP in {products_s * 1e3:.0f} ms of aten::bmm "
           f"({flops / max(products_s, 1e-9) / 1e9:.0f} GFLOP/s); Sinkhorn's matrix-vector products "
           f"{vectors_s * 1e3:.0f} ms")
+    counted = sum(event.flops for event in events if event.flops)
+    print(f"all the products the profiler counts (attention, linear layers, assignment; not the in-place "
+          f"addmm_): {counted / 1e9:.1f} GFLOP")
     return 0
 
 
