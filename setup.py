@@ -17,6 +17,8 @@ ROOT = Path(__file__).resolve().parent
 BUNDLED = [
     ("weights/imp_rootsift.pt", "weights"),
     ("weights/imp_aliked.pt", "weights"),
+    ("weights/aliked-n16.pth", "weights"),
+    ("weights/LICENSE_ALIKED", "weights"),
     ("weights/MODEL_CARD_ALIKED.md", "weights"),
     ("weights/README.md", "weights"),
     ("weights/MODEL_CARD.md", "weights"),

@@ -126,7 +126,11 @@ def test_a_tiny_run_writes_loadable_weights_and_a_before_after_report(tiny_run, 
     out = root / "out" / "mine.pt"
     model, meta = load_weights(out)
     assert model.config.features == "rootsift" and meta["step"] == 2
-    assert meta["finetune"]["init"] == str(random_weights.resolve())
+    # Provenance relative to the weights' folder: no absolute path of the machine travels.
+    assert (out.parent / meta["finetune"]["init"]).resolve() == random_weights.resolve()
+    assert (out.parent / meta["finetune"]["photos"][0]).resolve() == photos.resolve()
+    assert not any(Path(p).is_absolute() for p in [meta["finetune"]["init"], meta["finetune"]["report"],
+                                                  *meta["finetune"]["photos"], meta["train_config"]["out_dir"]])
     result = Matcher(weights=str(out), max_keypoints=128, resize=None, threads=1).match(
         photos / "0003.jpg", photos / "0004.jpg")
     assert result.num_matches > 0

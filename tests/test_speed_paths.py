@@ -297,6 +297,36 @@ def test_explicit_threads_reach_torch() -> None:
         torch.set_num_threads(before)
 
 
+def test_threads_above_the_cpu_count_are_clamped_with_a_warning(monkeypatch) -> None:
+    from impcli.errors import ImpWarning
+
+    assert devices.clamp_threads(2, cpus=2) == 2
+    with pytest.warns(ImpWarning, match="--threads 999 is more than the 2 CPUs"):
+        assert devices.clamp_threads(999, cpus=2) == 2
+    monkeypatch.setattr(devices, "usable_cpus", lambda: 1)
+    before = torch.get_num_threads()
+    try:
+        with pytest.warns(ImpWarning):
+            assert devices.set_threads(64) == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_cli_prints_the_threads_warning_as_one_line(tmp_path) -> None:
+    from pathlib import Path
+
+    examples = Path(__file__).parent / "data"
+    run = subprocess.run([sys.executable, "-m", "impcli", "match", str(examples / "herzjesu_0.jpg"),
+                          str(examples / "herzjesu_1.jpg"), "--max-keypoints", "64", "--resize", "320",
+                          "--threads", "999", "--quiet", "--out", str(tmp_path / "r.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    warning = [line for line in run.stderr.splitlines() if "--threads" in line]
+    assert warning == [f"Warning: --threads 999 is more than the {devices.usable_cpus()} CPUs this process may "
+                       f"use; using {devices.usable_cpus()}"] or devices.usable_cpus() >= 999
+    assert "Traceback" not in run.stderr and (tmp_path / "r.json").is_file()
+
+
 FAULTS_SCRIPT = """
 import resource, sys, numpy as np
 from impcli.allocator import keep_freed_memory

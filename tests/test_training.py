@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -215,6 +216,15 @@ def test_trainer_fine_tunes_from_weights(tiny_cache, tmp_path) -> None:
     tuned.cfg.steps = 1
     tuned.run()
     assert load_model(tmp_path / "ft" / "model.pt").config.num_blocks == 2
+    # The exported weights name the run's folders relative to the run, never as absolute paths.
+    from impcli.models.imp import load_weights
+
+    recorded = load_weights(tmp_path / "ft" / "model.pt")[1]["train_config"]
+    assert recorded["out_dir"] == "ft"
+    assert recorded["init_weights"] == "../base/model.pt"
+    run = tmp_path / "ft"
+    assert (run / recorded["val_dir"]).resolve() == Path(cfg.val_dir).resolve()
+    assert (run / recorded["train_dir"]).resolve() == Path(cfg.train_dir).resolve()
     assert any(not torch.equal(p, q) for p, q in zip(start.state_dict().values(), tuned.model.state_dict().values()))
 
 

@@ -4,11 +4,12 @@ and benchmarks."""
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import torch
 
-from .errors import ImpError
+from .errors import ImpError, ImpWarning
 
 #: Environment variables through which a user has already chosen the thread count.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -95,9 +96,24 @@ def default_threads(cpus: int | None = None, busy: int | None = None, torch_defa
     return threads
 
 
+def clamp_threads(threads: int, cpus: int | None = None) -> int:
+    """`threads`, or the CPUs this process may use where it asks for more, with an ImpWarning.
+
+    More threads than CPUs only wait for one another: `--threads 999` on 2 cores took 17.0 s
+    for the example pair against 1.5 s with the default.
+    """
+    cpus = usable_cpus() if cpus is None else cpus
+    if threads > cpus:
+        warnings.warn(ImpWarning(f"--threads {threads} is more than the {cpus} CPUs this process may use; "
+                                 f"using {cpus}"), stacklevel=2)
+        return cpus
+    return threads
+
+
 def set_threads(threads: int | None) -> int:
-    """Give torch and OpenCV `threads` (None: `default_threads`); the count torch now uses."""
-    chosen = threads or default_threads()
+    """Give torch and OpenCV `threads` (None: `default_threads`; at most the usable CPUs, see
+    `clamp_threads`); the count torch now uses."""
+    chosen = clamp_threads(int(threads)) if threads else default_threads()
     if chosen:
         import cv2
 

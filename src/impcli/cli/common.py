@@ -215,12 +215,7 @@ def build_matcher(options: dict[str, Any] | MatcherOptions) -> "Matcher":
 
     if not isinstance(options, MatcherOptions):
         options = MatcherOptions(**options)
-    if options.threads:
-        import cv2
-
-        # Matcher sets torch's thread count; OpenCV (SIFT, RANSAC) has its own pool.
-        cv2.setNumThreads(int(options.threads))
-    return Matcher(options)
+    return Matcher(options)  # it sets torch's and OpenCV's threads (devices.set_threads)
 
 
 def check_output_path(path: str | None, option: str) -> None:

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import atexit
 import gc
+import warnings
 
 import click
 
 from .. import __version__
 from ..allocator import keep_freed_memory
+from ..errors import ImpWarning
 from .average import average_command
 from .batch import batch
 from .bench import bench
@@ -60,6 +62,24 @@ stderr and exit status 1; `imp batch` exits with 2 when some pairs failed.
 def cli() -> None:
     # A command owns its process: freed tensors' memory is kept for reuse (allocator.py says why).
     keep_freed_memory()
+    show_warnings_as_one_line()
+
+
+def show_warnings_as_one_line() -> None:
+    """ImpWarning (a request the library adjusted) as one line on stderr, `Warning: ...`, as
+    errors are; every other warning as Python shows it."""
+    if getattr(warnings.showwarning, "_impcli", False):
+        return
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
+        if issubclass(category, ImpWarning):
+            click.echo(f"Warning: {message}", err=True)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    show._impcli = True  # type: ignore[attr-defined]
+    warnings.showwarning = show
 
 
 cli.add_command(match)

@@ -232,13 +232,12 @@ def run_benchmark(
     import cv2
     import torch
 
-    from ..devices import precision_name
+    from ..devices import precision_name, set_threads
     from ..io.images import load_image
     from ..pipeline.matcher import Matcher
 
     if threads:
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(threads)
+        set_threads(threads)
     threads = torch.get_num_threads()
     from ..errors import ImpError
 

@@ -750,10 +750,13 @@ def _write_outputs(model_path: Path, out: Path, json_file: Path, report: Finetun
     """The weights (imp_rootsift.pt's format, provenance in the metadata), then the report."""
     from ..io.results import write_json_atomic
     from ..models.imp import load_weights, save_model
+    from .trainer import relative_paths
 
     model, meta = load_weights(model_path)
-    summary = {"photos": report.photos, "init": report.init, "heldout_pairs": report.split["heldout_pairs"],
-               "train_pairs": report.split["train_pairs"], "verdict": report.verdict, "report": report.json,
+    # Paths relative to the weights' folder: no absolute path of this machine travels with them.
+    where = relative_paths({"photos": list(report.photos), "init": report.init, "report": report.json}, out.parent)
+    summary = {**where, "heldout_pairs": report.split["heldout_pairs"],
+               "train_pairs": report.split["train_pairs"], "verdict": report.verdict,
                "auc10": {m.mode: {"before": m.before["auc"]["10"], "after": m.after["auc"]["10"]} for m in report.modes}}
     save_model(model, out, {**meta, "finetune": summary})
     write_json_atomic(json_file, _finite(report.to_dict()))

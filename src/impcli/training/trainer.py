@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 
 from ..errors import ImpError
-from ..devices import resolve_device
+from ..devices import resolve_device, set_threads
 from ..safe_torch import load_tensors
 from ..models.imp import IMP, IMPConfig, load_model, save_model
 from ..models.sinkhorn import mutual_matches
@@ -95,7 +96,7 @@ class Trainer:
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+            set_threads(cfg.threads)
         # Sharp Sinkhorn assignments underflow into denormal floats, which x86 CPUs compute
         # 10-100x slower; flushing them to zero changes no result that matters.
         torch.set_flush_denormal(True)
@@ -271,7 +272,7 @@ class Trainer:
         return self.out / "model.pt"
 
     def export(self, path: Path) -> None:
-        meta = {"train_config": config_dict(self.cfg), "step": self.step}
+        meta = {"train_config": portable_config_dict(self.cfg), "step": self.step}
         save_model(self.model, path, meta)
 
 
@@ -304,3 +305,33 @@ def config_dict(cfg: TrainConfig) -> dict:
     d = asdict(cfg)
     d["model"] = cfg.model.to_dict()
     return d
+
+
+#: TrainConfig's fields that name files or folders.
+PATH_FIELDS = ("train_dir", "out_dir", "val_dir", "init_weights")
+
+
+def portable_config_dict(cfg: TrainConfig) -> dict:
+    """`config_dict` for a file that leaves the machine (shipped weights' metadata): the run
+    folder by its name, every other path relative to the run folder, so that no absolute path
+    of the training machine (its home or data folders) travels with the weights."""
+    d = config_dict(cfg)
+    return {**d, **relative_paths({k: d[k] for k in PATH_FIELDS}, Path(cfg.out_dir))}
+
+
+def relative_paths(fields: dict, run: Path) -> dict:
+    """Each path of `fields` (a str, a list of them, or None) relative to the run folder `run`;
+    `out_dir` becomes the run folder's name."""
+
+    def relative(path: str) -> str:
+        return Path(os.path.relpath(Path(path).absolute(), run.absolute())).as_posix()
+
+    out = {}
+    for key, value in fields.items():
+        if key == "out_dir" and value is not None:
+            out[key] = Path(value).name
+        elif isinstance(value, list):
+            out[key] = [relative(v) for v in value]
+        else:
+            out[key] = None if value is None else relative(value)
+    return out

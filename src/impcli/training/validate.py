@@ -31,6 +31,7 @@ import torch
 
 from .. import __version__
 
+from ..devices import set_threads
 from ..errors import ImpError
 from ..evaluation.scoring import EvalReport
 
@@ -98,7 +99,7 @@ def validate(weights: str | None, val_dir: str, num_pairs: int = 200, threads: i
     if (weights is None) == (baseline is None):
         raise ImpError("give matcher weights or --baseline (mnn, nnrt), not both or neither")
     if threads:
-        torch.set_num_threads(threads)
+        set_threads(threads)
     torch.set_flush_denormal(True)
     if baseline is not None:
         method = _baseline_method(baseline, val_dir, options)
