@@ -92,7 +92,7 @@ def test_images_folder_overrides_stored_paths(results, tmp_path, herzjesu):
     assert run(["viz", moved, "--images", folder, "--out", tmp_path / "x.png"]).exit_code == 0
 
 
-@pytest.mark.parametrize("case", ["not json", "wrong image", "gt without pose", "missing file"])
+@pytest.mark.parametrize("case", ["not json", "wrong image", "gt without pose", "missing file", "bad trace"])
 def test_viz_errors_are_one_line(case, results, tmp_path):
     target = results["plain"]
     extra: list = []
@@ -108,6 +108,11 @@ def test_viz_errors_are_one_line(case, results, tmp_path):
         target.write_text(json.dumps(data))
     elif case == "gt without pose":
         extra = ["--gt", DATA / "pairs_with_gt.txt"]
+    elif case == "bad trace":
+        data = json.loads(results["plain"].read_text())
+        data["iterations"].append({"stage": "refinement", "matches": 3})  # no entry writes this
+        target = tmp_path / "trace.json"
+        target.write_text(json.dumps(data))
     else:
         target = tmp_path / "absent.json"
     result = run(["viz", target, "--out", tmp_path / "p.png", *extra])

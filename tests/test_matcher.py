@@ -42,26 +42,26 @@ def warped(image0) -> np.ndarray:
 def test_early_stop_triggers_on_an_easy_pair_not_before_block_three(image0, warped) -> None:
     m = Matcher(model=untrained(6), max_keypoints=512, resize=640)
     r = m.match(image0, warped)
-    blocks = [it for it in r.iterations if "block" in it]
-    assert 3 <= len(blocks) < 6
-    assert "pose_change_deg" in blocks[-1] and blocks[-1]["pose_change_deg"] < 1.5
+    blocks = r.blocks
+    assert 3 <= r.blocks_run < 6
+    assert blocks[-1].pose_change_deg is not None and blocks[-1].pose_change_deg < 1.5
     # Poses are estimated from the third block on, never before.
-    assert all("inliers" not in it for it in blocks[:2])
+    assert all(it.inliers is None for it in blocks[:2])
     assert r.F is not None and r.num_inliers > 50
 
     full = Matcher(model=untrained(6), max_keypoints=512, resize=640, early_stop=False).match(image0, warped)
-    assert len([it for it in full.iterations if "block" in it]) == 6
+    assert full.blocks_run == 6
 
 
 def test_early_stop_waits_for_a_pose_with_enough_inliers(image0, warped) -> None:
     opts = {"model": untrained(6), "max_keypoints": 512, "resize": 640}
     stopped = Matcher(**opts).match(image0, warped)
-    blocks = [it for it in stopped.iterations if "block" in it]
+    blocks = stopped.blocks
     assert len(blocks) < 6
     # The same pair, the same converging poses, but none has this many inliers: no stop.
-    needed = max(it.get("inliers", 0) for it in blocks) + 1
+    needed = max(it.inliers or 0 for it in blocks) + 1
     full = Matcher(min_stop_inliers=needed, **opts).match(image0, warped)
-    assert len([it for it in full.iterations if "block" in it]) == 6
+    assert full.blocks_run == 6
 
 
 def _scripted(monkeypatch, inliers: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -102,7 +102,7 @@ def test_pose_guided_matching_gates_with_the_chosen_block_estimate(monkeypatch, 
     Fs, seen = _scripted(monkeypatch, [20, 60, 35, 25])
     r = Matcher(model=untrained(6), max_keypoints=256, resize=640, guide_with=guide_with).match(image0, warped)
     assert len(seen) == 1 and np.array_equal(seen[0], Fs[expected])
-    assert r.iterations[-1]["stage"] == "pose_guided" and r.iterations[-1]["gated_by_block"] == expected + 3
+    assert r.pose_guided and r.iterations[-1].gated_by_block == expected + 3
 
 
 def test_matches_follow_the_true_homography(image0, warped) -> None:
@@ -147,8 +147,8 @@ def test_eimp_prunes_for_real_and_returns_original_indices(image0) -> None:
     eimp = Matcher(model=with_dustbin(untrained(4), 45.0), mode="eimp", min_pool_keypoints=64, **opts).match(
         image0, crop
     )
-    blocks = [it for it in eimp.iterations if "block" in it]
-    assert blocks[-1]["keypoints0"] < blocks[0]["keypoints0"]  # fewer keypoints in later blocks
+    blocks = eimp.blocks
+    assert blocks[-1].keypoints0 < blocks[0].keypoints0  # fewer keypoints in later blocks
     assert np.array_equal(imp.keypoints0, eimp.keypoints0) and np.array_equal(imp.keypoints1, eimp.keypoints1)
     # The crop is an identity transform: an inlier must join the same location in both images
     # (with indices into the pruned sets, the matches would join unrelated keypoints).
@@ -165,7 +165,7 @@ def test_eimp_leaves_sets_at_the_floor_whole(image0) -> None:
 
     def kept(**extra) -> list[tuple[int, int]]:
         r = Matcher(model=with_dustbin(untrained(4), 45.0), **opts, **extra).match(image0, crop)
-        return [(it["keypoints0"], it["keypoints1"]) for it in r.iterations if "block" in it]
+        return [(it.keypoints0, it.keypoints1) for it in r.blocks]
 
     floor = MatcherOptions().min_pool_keypoints
     default = kept()
@@ -186,7 +186,7 @@ def test_eimp_is_imp_when_no_set_is_above_the_floor(image0, warped) -> None:
     assert np.array_equal(imp.matches, eimp.matches) and np.array_equal(imp.inliers, eimp.inliers)
 
     def steps(r) -> list[dict]:
-        return [{k: v for k, v in it.items() if k != "time_s"} for it in r.iterations]
+        return [{k: v for k, v in it.to_dict().items() if k != "time_s"} for it in r.iterations]
 
     assert steps(imp) == steps(eimp)  # same blocks, and no matching before the first pose block
     assert "matches" not in steps(eimp)[0]

@@ -234,7 +234,7 @@ def test_fast_and_reference_kernels_give_the_same_matches(mode: str, example_pai
     fast, reference = results["fast"], results["reference"]
     assert np.array_equal(fast.matches, reference.matches)
     assert np.allclose(fast.scores, reference.scores, atol=1e-4)
-    assert [it.get("keypoints0") for it in fast.iterations] == [it.get("keypoints0") for it in reference.iterations]
+    assert [it.keypoints0 for it in fast.blocks] == [it.keypoints0 for it in reference.blocks]
     assert fast.config["kernels"] == "fast" and reference.config["kernels"] == "reference"
 
 

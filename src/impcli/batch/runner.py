@@ -261,13 +261,14 @@ def _match_one(matcher: "Matcher", features: FeatureStore, matches: MatchStore, 
 def stored_result(features: FeatureStore, matches: MatchStore, entry: PairEntry, images: Path) -> "MatchResult":
     """A MatchResult rebuilt from the two HDF5 files."""
     from ..pipeline.result import MatchResult
+    from ..pipeline.trace import trace_from_dicts
 
     f0, f1 = features.read(entry.name0), features.read(entry.name1)
     m = matches.read(entry.name0, entry.name1)
     return MatchResult(
         keypoints0=f0.keypoints, keypoints1=f1.keypoints, matches=m["matches"], scores=m["scores"],
         inliers=m["inliers"], image_size0=f0.image_size, image_size1=f1.image_size,
-        F=m["F"], E=m["E"], R=m["R"], t=m["t"], iterations=m["iterations"], flags=m["flags"],
+        F=m["F"], E=m["E"], R=m["R"], t=m["t"], iterations=trace_from_dicts(m["iterations"]), flags=m["flags"],
         timing=m["timing"], config=m["config"],
         paths=(str(images / entry.name0), str(images / entry.name1)),
     )

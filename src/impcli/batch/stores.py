@@ -40,6 +40,7 @@ from .. import __version__
 from ..errors import ImpError
 from ..features.base import Features
 from ..io.results import to_json
+from ..pipeline.trace import trace_to_dicts
 
 #: Written last in every group: a group without it was interrupted and is rewritten.
 COMPLETE = "complete"
@@ -324,7 +325,8 @@ class MatchStore(_H5Store):
             g.attrs["num_matches"] = int(result.num_matches)
             g.attrs["num_inliers"] = int(result.num_inliers)
             for key in _JSON_ATTRS:
-                g.attrs[key] = to_json(getattr(result, key))
+                value = getattr(result, key)
+                g.attrs[key] = to_json(trace_to_dicts(value) if key == "iterations" else value)
             g.attrs[COMPLETE] = True
             _link_for_hloc(f, hloc_pair_name(name0, name1), pair_key(name0, name1))
 

@@ -119,15 +119,14 @@ def _rotation_deg(R: "np.ndarray") -> float:
 
 def summary_rows(result: "MatchResult") -> list[tuple[str, str]]:
     """The human summary of a result, as (label, value) rows."""
-    blocks = [it for it in result.iterations if "block" in it]
     total_blocks = result.config.get("model", {}).get("num_blocks")
     n0, n1 = len(result.keypoints0), len(result.keypoints1)
     ratio = f" ({100.0 * result.num_inliers / result.num_matches:.0f}%)" if result.num_matches else ""
     model = "E (calibrated)" if result.E is not None else ("F" if result.F is not None else "none")
-    ran = f"{len(blocks)}" + (f" of {total_blocks}" if total_blocks else "")
-    if total_blocks and len(blocks) < total_blocks:
+    ran = f"{result.blocks_run}" + (f" of {total_blocks}" if total_blocks else "")
+    if total_blocks and result.blocks_run < total_blocks:
         ran += " (early stop)"
-    if any(it.get("stage") == "pose_guided" for it in result.iterations):
+    if result.pose_guided:
         ran += " + pose-guided"
     rows = [
         ("keypoints", f"{n0} / {n1}"),

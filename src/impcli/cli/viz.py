@@ -93,9 +93,8 @@ def ground_truth_pose(source: str, names: tuple[str | None, str | None]) -> "np.
 def titles(result: "MatchResult", pose_errors: tuple[float, float] | None = None) -> tuple[str, str]:
     """The header lines: counts first, then where the numbers come from."""
     mode = str(result.config.get("mode", "imp")).upper()
-    blocks = sum(1 for it in result.iterations if "block" in it)
     ratio = f" ({100.0 * result.num_inliers / result.num_matches:.0f}%)" if result.num_matches else ""
-    title = f"{mode}   {result.num_matches} matches   {result.num_inliers} inliers{ratio}   {blocks} blocks"
+    title = f"{mode}   {result.num_matches} matches   {result.num_inliers} inliers{ratio}   {result.blocks_run} blocks"
     if pose_errors is not None:
         title += f"   pose error R {pose_errors[0]:.2f}°  t {pose_errors[1]:.2f}°"
     names = [os.path.basename(p) if p else f"image {i}" for i, p in enumerate(result.paths)]
@@ -130,7 +129,7 @@ def figure(result: "MatchResult", json_path: Path | None = None, images: str | N
     return match_figure(
         shown[0], shown[1], result.keypoints0, result.keypoints1, result.matches, result.inliers,
         title=title, subtitle=subtitle, F=result.F, epipolar=epipolar,
-        iterations=result.iterations if iterations else None,
+        iterations=[entry.to_dict() for entry in result.iterations] if iterations else None,
     )
 
 

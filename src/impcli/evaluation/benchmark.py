@@ -298,13 +298,13 @@ def run_benchmark(
                     cpu[key].append(time.process_time() - started)
                 peaks[key] = max(peaks[key], memory.peak)
                 times[key].append(result.timing["match_s"])
-                blocks[key].append(len([it for it in result.iterations if "block" in it]))
+                blocks[key].append(result.blocks_run)
         for key, matcher in matchers.items():
             mode, kernel, name = key
             result = results[key]
-            last = [it for it in result.iterations if "block" in it][-1]
+            last = result.blocks[-1]
             row = BenchRow(mode, n, statistics.median(times[key]), times[key], float(np.mean(blocks[key])),
-                           peaks[key] / 2**30, (last["keypoints0"], last["keypoints1"]), result.num_matches,
+                           peaks[key] / 2**30, (last.keypoints0, last.keypoints1), result.num_matches,
                            kernels=kernel, cpu_s=statistics.median(cpu[key]), precision=name)
             report.rows.append(row)
             if progress:

@@ -136,8 +136,7 @@ class LearnedMethod:
 
     def match(self, f0: Features, f1: Features, K0: np.ndarray | None, K1: np.ndarray | None) -> Outcome:
         result = self.matcher.match_features(f0, f1, K0, K1)
-        blocks = sum(1 for entry in result.iterations if "block" in entry)
-        return Outcome(result.matches, result.R, result.t, blocks, result.timing["match_s"], list(result.flags))
+        return Outcome(result.matches, result.R, result.t, result.blocks_run, result.timing["match_s"], list(result.flags))
 
 
 class BaselineMethod:

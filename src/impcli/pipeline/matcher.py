@@ -24,6 +24,7 @@ from .geometry import estimate_pose, ransac_threshold_px, without_degeneracy
 from .iterative import run_loop
 from .options import MatcherOptions
 from .result import MatchResult
+from .trace import TraceEntry
 
 ImageInput = Union[str, os.PathLike, np.ndarray]
 MATCHER_WEIGHTS_ENV = "IMPCLI_MATCHER_WEIGHTS"
@@ -153,7 +154,7 @@ class Matcher:
         flags: list[str] = []
         matches = np.zeros((0, 2), np.int64)
         scores = np.zeros((0,), np.float32)
-        iterations: list[dict] = []
+        iterations: list[TraceEntry] = []
         if len(feats0) < 2 or len(feats1) < 2:
             flags.append("few_keypoints")
         else:

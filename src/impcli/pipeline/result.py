@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from .trace import BlockEntry, PoseGuidedEntry, TraceEntry, trace_from_dicts, trace_to_dicts
+
 
 def _list(a: np.ndarray | None) -> Any:
     return None if a is None else np.asarray(a).tolist()
@@ -19,7 +21,8 @@ class MatchResult:
     matches: (M, 2) int indices into keypoints0 / keypoints1; scores: (M,) float;
     inliers: (M,) bool from the final robust estimate (all False when there is none).
     F, E, R, t: numpy arrays, or None where unknown (E, R, t need intrinsics).
-    iterations: the per-block trace (dicts). flags: warnings a user should see
+    iterations: the loop's trace (`pipeline.trace`): a BlockEntry per block run, then a
+    PoseGuidedEntry where pose-guided matching ran. flags: warnings a user should see
     (e.g. "no_pose", "few_keypoints", "degenerate:zero_baseline"); reasons: a sentence for
     the flags that need one (flag -> text). timing: seconds per stage.
     """
@@ -35,7 +38,7 @@ class MatchResult:
     E: np.ndarray | None = None
     R: np.ndarray | None = None
     t: np.ndarray | None = None
-    iterations: list[dict] = field(default_factory=list)
+    iterations: list[TraceEntry] = field(default_factory=list)
     flags: list[str] = field(default_factory=list)
     reasons: dict[str, str] = field(default_factory=dict)
     timing: dict[str, float] = field(default_factory=dict)
@@ -51,8 +54,19 @@ class MatchResult:
         return int(np.count_nonzero(self.inliers))
 
     @property
+    def blocks(self) -> list[BlockEntry]:
+        """The trace's block entries (the pose-guided entry left out)."""
+        return [entry for entry in self.iterations if isinstance(entry, BlockEntry)]
+
+    @property
     def blocks_run(self) -> int:
-        return len(self.iterations)
+        """How many network blocks ran (pose-guided matching is not one)."""
+        return len(self.blocks)
+
+    @property
+    def pose_guided(self) -> bool:
+        """Did pose-guided matching run?"""
+        return any(isinstance(entry, PoseGuidedEntry) for entry in self.iterations)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dictionary (numpy arrays become lists, unknowns None)."""
@@ -75,7 +89,7 @@ class MatchResult:
             "E": _list(self.E),
             "R": _list(self.R),
             "t": _list(self.t),
-            "iterations": self.iterations,
+            "iterations": trace_to_dicts(self.iterations),
             "flags": list(self.flags),
             "reasons": dict(self.reasons),
             "timing": dict(self.timing),
@@ -107,7 +121,7 @@ class MatchResult:
             E=opt(d.get("E")),
             R=opt(d.get("R")),
             t=opt(d.get("t")),
-            iterations=list(d.get("iterations", [])),
+            iterations=trace_from_dicts(d.get("iterations", [])),
             flags=list(d.get("flags", [])),
             reasons=dict(d.get("reasons", {})),
             timing=dict(d.get("timing", {})),
