@@ -133,7 +133,7 @@ def run_time(args: argparse.Namespace) -> None:
 
     def impcli_run(mode: str):
         result = matchers[mode].match_features(f0, f1)
-        return len(result.matches), sum(1 for e in result.iterations if "block" in e)
+        return len(result.matches), result.blocks_run
 
     runs = {"lightglue, 9 layers": lambda: lightglue_matches(full, f0, f1),
             "lightglue, adaptive": lambda: lightglue_matches(adaptive, f0, f1),

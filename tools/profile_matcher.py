@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(3):
         result = matcher.match_features(f0, f1)
         times.append(result.timing["match_s"])
-    blocks = [(it["keypoints0"], it["keypoints1"]) for it in result.iterations if "block" in it]
+    blocks = [(it.keypoints0, it.keypoints1) for it in result.blocks]
     print(f"{args.mode} at {args.keypoints} keypoints, {args.threads} threads: "
           f"median {statistics.median(times):.3f} s of {', '.join(f'{t:.3f}' for t in times)}")
     print("keypoints per block:", ", ".join(f"{n0} x {n1}" for n0, n1 in blocks))
