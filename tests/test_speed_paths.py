@@ -1,6 +1,6 @@
 """The fast paths (issue 24) against the reference they replace: same numbers, same matches.
 
-Speed itself is measured (README, Speed), never asserted; what is asserted here is that each
+Speed itself is measured (docs/performance.md), never asserted; what is asserted here is that each
 fast path computes what its reference computes, that it steps aside where it cannot, and that
 the choices of threads and precision follow their rules.
 """

@@ -25,7 +25,7 @@ def keep_freed_memory(environ: MutableMapping[str, str] = os.environ) -> bool:
     By default glibc maps every block above 32 MB afresh and unmaps it when it is freed, so each
     large tensor starts on new pages that the kernel faults in on first touch. An ALIKED
     extraction allocates maps of 46-92 MB one after another; on this project's 2-core virtual
-    machine those faults took about a third of its time (README, Speed). With mapping off and a
+    machine those faults took about a third of its time (docs/performance.md). With mapping off and a
     2 GB trim threshold, freed blocks stay in the heap and are reused; the price is that the
     process keeps about its peak memory until it ends. One arena for all threads, so that what
     the extraction threads free is reused by the matcher in the main thread: with an arena per
@@ -63,7 +63,7 @@ def advise_huge_pages(address: int, length: int) -> bool:
     Meant for a large buffer that is about to be written for the first time. A fresh 64 MB
     buffer is 16,384 small pages, each faulted in on first touch; on this project's virtual
     machines a 2048 x 2048 q k^T into such a buffer took 31 ms, against 13 ms with this advice
-    and 9 ms into memory already touched (`tools/time_products.py`; README, Speed). With the
+    and 9 ms into memory already touched (`tools/time_products.py`; docs/performance.md). With the
     advice it is 32 huge-page faults. It changes no value and holds no memory
     after the buffer is freed (unlike `keep_freed_memory`), so a library may give it.
 

@@ -75,7 +75,7 @@ def default_threads(cpus: int | None = None, busy: int | None = None, torch_defa
     min(usable CPUs, torch's own default (the physical cores)) less the CPUs other processes
     keep busy, at least 1. torch's OpenMP threads wait for each other at every operation: one
     of them descheduled by another process stalls the rest, and on this project's 2-core machine
-    with other jobs running, 2 threads ran the matcher up to 2.5x slower than 1 (README, Speed).
+    with other jobs running, 2 threads ran the matcher up to 2.5x slower than 1 (docs/performance.md).
     None when OMP_NUM_THREADS or MKL_NUM_THREADS is set: the user has chosen.
 
     Without arguments the answer is worked out at the first call and kept for the process: a
@@ -152,7 +152,7 @@ def resolve_precision(name: str | None, device: torch.device) -> torch.dtype:
     path is untested on a GPU.
 
     auto is not the default: a path is the default only if every development set stays within
-    0.5 AUC@10 of float32, and bf16 moved three of them by 2-3 points (README, Speed).
+    0.5 AUC@10 of float32, and bf16 moved three of them by 2-3 points (docs/performance.md).
     """
     if name == "auto":
         return torch.bfloat16 if device.type == "cpu" and cpu_has_fast_bf16() else torch.float32

@@ -17,7 +17,7 @@ from .common import stdout_console, user_errors
 @click.option("--runs", type=int, default=3, show_default=True, help="Timed runs after one warm-up (median).")
 @click.option("--threads", type=int, default=None,
               help="Threads for torch and OpenCV (default: all cores; on a machine busy with other jobs 1 is "
-                   "often faster, README Speed).")
+                   "often faster, docs/performance.md).")
 @click.option("--weights", type=click.Path(exists=True, dir_okay=False), default=None, help="Matcher weights.")
 @click.option("--upscale", type=float, default=1.5, show_default=True,
               help="Enlarge the images first, so they give enough keypoints for the largest counts.")

@@ -19,7 +19,7 @@ INSTALL_HINT = "pip install 'impcli[cluster]' (dask[distributed])"
 
 #: Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand freed memory back
 #: sooner). That also fixes glibc's mmap threshold, so every large torch temporary becomes a fresh
-#: mmap and its page faults: a 1024-keypoint match ran 19-55 % slower (README, Running on a cluster).
+#: mmap and its page faults: a 1024-keypoint match ran 19-55 % slower (docs/cluster.md).
 #: Local workers get glibc's defaults instead, as a one-process `imp batch` has; None unsets it.
 TRIM_SETTING = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 

@@ -435,7 +435,7 @@ class ALIKED:
     (the best by score). By default every image enters the network as three equal grey
     channels, as the reference does for grey input (and as the test fixture checks). With
     `colour` a colour image enters in colour (`LoadedImage.rgb`, from `load_image(colour=True)`),
-    as the network was trained; grey images stay grey. The README's Accuracy section compares the two.
+    as the network was trained; grey images stay grey. docs/accuracy.md compares the two.
     """
 
     name = "aliked"

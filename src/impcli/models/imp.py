@@ -159,7 +159,7 @@ def aligned(columns: int) -> int:
 
     A matrix product whose output rows are not 32-byte aligned ran at about half speed with
     torch's CPU BLAS (2 cores, AVX2: q k^T at 1694 x 1694 keypoints 13.39 ms, at 1712 x 1712
-    6.66 ms; `tools/time_products.py`, README), and EIMP's pooling leaves sets of any size. So such
+    6.66 ms; `tools/time_products.py`, docs/performance.md), and EIMP's pooling leaves sets of any size. So such
     matrices are written into rows padded to the next multiple of 8 and handed on as views of
     their first `columns` entries; the padding holds nothing anyone reads, and the values are
     those of the unpadded matrices.

@@ -103,7 +103,7 @@ def _pairs(matches0: torch.Tensor, scores0: torch.Tensor) -> tuple[np.ndarray, n
 #: The type of the fast Sinkhorn's kernel and sums in matching (`models.sinkhorn.scaling_sinkhorn`).
 #: float32 reads half the memory of float64 per matrix-vector product; on the five development
 #: sets every one of 204 results (pairs x IMP / EIMP, RootSIFT) came out as with float64 sums:
-#: the same matches, correct matches, blocks and pose error (README, Speed), and so did the 204
+#: the same matches, correct matches, blocks and pose error (docs/performance.md), and so did the 204
 #: with ALIKED.
 SINKHORN_KERNEL = torch.float32
 

@@ -89,7 +89,7 @@ class MatcherOptions:
     precision: str | None = option(
         None, "Network blocks in fp32 (default) or bf16 (autocast; scores, Sinkhorn and poses stay fp32); auto: "
               "bf16 only on a CPU with AMX or AVX-512 BF16, else fp32, and fp32 on CUDA (bf16 untested on a GPU). "
-              "bf16 is up to 1.9x faster on such CPUs but moved three development sets by 2-3 AUC@10 (README, Speed).",
+              "bf16 is up to 1.9x faster on such CPUs but moved three development sets by 2-3 AUC@10 (docs/performance.md).",
         choices=PRECISIONS)
     kernels: str | None = option(
         None, "fast (default): scaling-form Sinkhorn, fused attention where no probability is read, reused "
@@ -105,12 +105,12 @@ class MatcherOptions:
               "$IMPCLI_ALIKED_WEIGHTS).", metavar="PATH",
         recorded=False)
     # Off by default: the ALIKED matcher weights were trained on grey input; on, ALIKED + mutual
-    # NN gained on rgbd and homography and lost 0.1-0.3 on strecha and kitti (README, Accuracy).
+    # NN gained on rgbd and homography and lost 0.1-0.3 on strecha and kitti (docs/accuracy.md).
     colour: bool = option(False, "ALIKED: colour images enter the network in colour, as it was trained (default: "
                                  "grey, three equal channels). RootSIFT and SuperPoint read grey only.")
     # None keeps each detector's published value. On the indoor rgbd pairs ALIKED's 0.2 leaves
     # about 500 keypoints of 2048, and 0 lifted ALIKED + mutual NN there from 57.2 to 86.0 AUC@10
-    # (README, With ALIKED features); the shipped ALIKED matcher was trained at 0.2.
+    # (docs/accuracy.md, ALIKED); the shipped ALIKED matcher was trained at 0.2.
     detection_threshold: float | None = option(
         None, "ALIKED and SuperPoint: keypoint score threshold (default: their authors', 0.2 and 0.005); 0 keeps "
               "the strongest --max-keypoints local maxima however weak. RootSIFT ignores it.", minimum=0.0)
@@ -146,7 +146,7 @@ class MatcherOptions:
     # down by more than 0.7) at the same speed at 2k+ keypoints (weights/MODEL_CARD.md).
     min_pool_keypoints: int = option(512, "EIMP: a set of at most this many keypoints is not pruned.", minimum=0)
     # At 2k keypoints best_match ran at 0.54x IMP-all against 0.81x, with pose AUC@10 within
-    # 1 point of IMP on every dev pose set (README, Performance).
+    # 1 point of IMP on every dev pose set (docs/performance.md).
     pool_candidates: str = option(
         "best_match", "EIMP: keypoints that stay by their best match's probability, or by matchability "
                       "(keeps more, slower).", choices=CANDIDATES)
@@ -156,7 +156,7 @@ class MatcherOptions:
     ransac_confidence: float = option(0.9999, "Robust estimator confidence.", minimum=0.0, maximum=1.0,
                                       min_open=True)
     # RANSAC's pose is its best sample's; refit on every inlier it lifted dev pose AUC@10 on
-    # strecha_wide and rgbd by 0.6 and 1.3 (README, Accuracy).
+    # strecha_wide and rgbd by 0.6 and 1.3 (docs/accuracy.md).
     refine_pose: bool = option(True, "With intrinsics: refit the final R, t on all inliers (robust Sampson "
                                      "least squares).", off_help="Report the robust estimator's R, t as it is.")
 
@@ -200,7 +200,7 @@ class MatcherOptions:
 #: and `reconstruction.reconstruct` given keyword arguments). Pose-guided matching adds matches the
 #: network was less sure of, inside a band around the pair's own F: they pass the two-view inlier
 #: test but are less precise, and bundle adjustment pays for them (measured on the Strecha dev
-#: scenes, with the noise of those scores: README, Reconstruction).
+#: scenes, with the noise of those scores: docs/reconstruction.md).
 RECONSTRUCTION_DEFAULTS: Mapping[str, Any] = MappingProxyType({"pose_guided": False})
 
 

@@ -55,7 +55,7 @@ def random_crop(pair: dict[str, np.ndarray], min_fraction: float, rng: np.random
     """Crop each view independently to a random window.
 
     Synthetic cameras look at nearly the same point, so the overlap sits near the centre of both
-    images and the network can learn to match by position (MODEL_CARD.md, Limitations).
+    images and the network can learn to match by position (weights/MODEL_CARD.md, Training recipe).
     Independent crops move the overlap around each image, as real wide-baseline pairs do.
     """
     if not 0.0 < min_fraction <= 1.0:
