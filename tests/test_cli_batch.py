@@ -277,7 +277,7 @@ def test_pair_file_names_fit_every_file_system():
         assert len(name.encode("utf-8")) <= 200 and name.endswith(".json")
         assert set(name) <= set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-~%+=")
         assert name == pair_filename(*names)  # stable between runs
-        assert not name.split(".")[0].split("+")[0].upper() in {"CON", "NUL"}
+        assert name.split(".")[0].split("+")[0].upper() not in {"CON", "NUL"}
     assert pair_filename(long0, long1) != pair_filename(long0, long1 + "x")  # the hash tells them apart
     assert pair_filename(*JAPANESE) != pair_filename(*JAPANESE[::-1])
 

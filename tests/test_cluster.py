@@ -23,7 +23,7 @@ pytest.importorskip("distributed")
 
 from conftest import DATA  # noqa: E402
 from impcli import ImpError  # noqa: E402
-from impcli.batch import BatchCounts, MatchStore, extract, match, run_batch  # noqa: E402
+from impcli.batch import BatchCounts, MatchStore, run_batch  # noqa: E402
 from impcli.cli.main import cli  # noqa: E402
 from impcli.cluster import ClusterEngine, cluster_client, dashboard_link  # noqa: E402
 
