@@ -142,7 +142,7 @@ def cpu_has_fast_bf16() -> bool:
     """
     probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
     if all(callable(probe) for probe in probes):
-        return any(probe() for probe in probes)
+        return any(probe() for probe in probes if callable(probe))
     return bool(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 

@@ -20,7 +20,7 @@ from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union
+from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence, Union, cast
 
 from ..errors import ImpError
 from ..io.pairs import PairEntry
@@ -304,7 +304,7 @@ def _names(names_or_pairs: PairsLike | Sequence[str]) -> list[str]:
     if not isinstance(names_or_pairs, (str, os.PathLike)):
         listed = list(names_or_pairs)
         if all(isinstance(name, str) for name in listed):
-            return list(dict.fromkeys(listed))
+            return list(dict.fromkeys(cast("list[str]", listed)))
         names_or_pairs = listed
     return image_names(as_entries(names_or_pairs))
 

@@ -112,10 +112,10 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
         extraction = Table(title=f"feature extraction per image, {report.threads} threads")
         for col in ("features", "image size", "keypoint budget", "keypoints", "median time"):
             extraction.add_column(col, justify="right")
-        for row in report.extraction:
-            size = f"{row.image_size[0]}x{row.image_size[1]}"
-            extraction.add_row(row.features, size, str(row.max_keypoints or "-"), f"{row.keypoints:.0f}",
-                               f"{row.median_s:.3f} s")
+        for timed in report.extraction:
+            size = f"{timed.image_size[0]}x{timed.image_size[1]}"
+            extraction.add_row(timed.features, size, str(timed.max_keypoints or "-"), f"{timed.keypoints:.0f}",
+                               f"{timed.median_s:.3f} s")
         out.print(extraction)
     for name, reason in report.extraction_skipped.items():
         first = reason.split(";")[0]

@@ -112,7 +112,7 @@ def synthetic(out: str, start: int, num: int, workers: int, max_keypoints: int, 
 
     folder = texture_folder(textures, procedural)
     try:
-        cameras = CameraRange(tuple(baseline), max_rotation, gaze_offset)
+        cameras = CameraRange((baseline[0], baseline[1]), max_rotation, gaze_offset)
     except ValueError as exc:
         raise ImpError(str(exc)) from None
     with progress_bar(f"building {Path(out).name}", quiet) as update:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import gc
 import warnings
+from typing import TextIO
 
 import click
 
@@ -72,7 +73,8 @@ def show_warnings_as_one_line() -> None:
         return
     shown = warnings.showwarning
 
-    def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
         if issubclass(category, ImpWarning):
             click.echo(f"Warning: {message}", err=True)
         else:

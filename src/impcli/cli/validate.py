@@ -67,6 +67,6 @@ def validate_command(weights: str | None, val_dir: str, baseline: str | None, nu
         console.width = 160
     print_report(report, console)
     summary = report.sets[0].summaries[0]
-    if summary.precision_per_block is not None:
+    if summary.precision_per_block is not None and summary.recall_per_block is not None:
         console.print("per block  precision " + " ".join(f"{100 * p:.1f}" for p in summary.precision_per_block))
         console.print("           recall    " + " ".join(f"{100 * r:.1f}" for r in summary.recall_per_block))

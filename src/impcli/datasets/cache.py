@@ -67,8 +67,8 @@ class CacheSpec:
     detection_threshold: float | None = None  # ALIKED / SuperPoint; None: the extractor's own
 
     def to_json(self) -> dict:
-        d = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints, "size": list(self.size),
-             "extractor": self.extractor, "version": self.version}
+        d: dict[str, object] = {"texture_dir": self.texture_dir, "max_keypoints": self.max_keypoints,
+                                "size": list(self.size), "extractor": self.extractor, "version": self.version}
         if self.extractor_weights is not None:
             d["extractor_weights"] = self.extractor_weights
         if self.cameras != CameraRange():  # written only when set, so older caches still match
@@ -175,7 +175,7 @@ def write_shard(path: Path, records: list[dict]) -> dict[str, np.ndarray]:
     arrays = pack_records(records)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy's stub fears a key named allow_pickle
     os.replace(tmp, path)
     return arrays
 

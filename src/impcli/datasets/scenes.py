@@ -153,6 +153,7 @@ def load_depth(path: Path, size: tuple[int, int]) -> np.ndarray:
     """z-depth as float32 at the image's (width, height); 0 where unknown."""
     if not path.is_file():
         raise ImpError(f"depth map not found: {path}")
+    depth: np.ndarray  # float32 throughout: cv2.resize keeps the dtype
     try:
         if path.suffix == ".h5":
             import h5py

@@ -193,7 +193,7 @@ def draw_pairs(candidates: Sequence[PairCandidate], max_pairs: int, seed: int = 
         k = int(np.clip(np.searchsorted(bins, c.rotation_deg, side="right") - 1, 0, len(groups) - 1))
         groups[k].append(c)
     for g in groups:
-        rng.shuffle(g)  # type: ignore[arg-type]
+        rng.shuffle(g)
     picked: list[PairCandidate] = []
     while len(picked) < max_pairs and any(groups):
         for g in groups:

@@ -312,8 +312,8 @@ def run_benchmark(
     report.extraction = time_extraction(image0, image1, extracting, resize=extract_resize, runs=runs)
     report.extraction_skipped = skipped
     if progress:
-        for row in report.extraction:
-            progress(f"{row.features} extraction: {row.median_s:.3f} s per image")
+        for timed in report.extraction:
+            progress(f"{timed.features} extraction: {timed.median_s:.3f} s per image")
     return report
 
 

@@ -194,7 +194,7 @@ def build_methods(
     matcher_options: dict[str, Any],
 ) -> list[Method]:
     """A Matcher per learned method (options: the shared ones, then the method's own)."""
-    shared = dict(features=features, max_keypoints=max_keypoints, resize=resize, device=device)
+    shared: dict[str, Any] = dict(features=features, max_keypoints=max_keypoints, resize=resize, device=device)
     baseline_options = MatcherOptions(**shared, **matcher_options)
     methods: list[Method] = []
     for spec in specs:

@@ -191,7 +191,8 @@ def compare_reports(paths: Sequence[str], set_name: str | None = None, methods: 
         if len(reports) == 1:
             if len(methods) != 2:
                 raise ImpError("one report needs --methods A,B")
-            groups = [tuple(_side(reports[0], paths[0], set_name, m, label=m) for m in methods)]
+            groups = [(_side(reports[0], paths[0], set_name, methods[0], label=methods[0]),
+                       _side(reports[0], paths[0], set_name, methods[1], label=methods[1]))]
         else:
             groups = _two_by_two(reports, paths, set_name, methods)
     except (KeyError, TypeError, ValueError):

@@ -79,6 +79,7 @@ def _check_upright(entry: PairEntry, where: str) -> None:
 
 def _with_ground_truth(entry: PairEntry, where: str) -> Pair:
     if entry.T_0to1 is not None:
+        assert entry.K0 is not None and entry.K1 is not None  # io.pairs reads K0, K1 with T_0to1
         _check_upright(entry, where)
         return PosePair(entry.name0, entry.name1, entry.K0, entry.K1, entry.T_0to1, line=entry.line)
     if entry.H is not None:

@@ -57,7 +57,7 @@ def reads_colour(name: str) -> bool:
     return bool(getattr(extractor_class(name), "reads_colour", False))
 
 
-def extractor_class(name: str) -> type:
+def extractor_class(name: str) -> type[Extractor]:
     """The class registered as `name` (imports its module); ImpError for an unknown name."""
     key = str(name).strip().lower()
     if key not in _REGISTRY:

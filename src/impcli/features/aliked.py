@@ -26,6 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import metadata, util
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -315,7 +316,7 @@ class ALIKEDNet(nn.Module):
         The head's first layer, a 1x1 convolution of the stacked map, is linear, as is upsampling:
         each level is mixed down to the head's few channels first, then upsampled.
         """
-        first, rest = self.score_head[0].weight.flatten(1), self.score_head[1:]
+        first, rest = cast(nn.Conv2d, self.score_head[0]).weight.flatten(1), self.score_head[1:]
         quarter = full.shape[1]
         summed = (first[:, :quarter] @ full.t()).view(1, -1, *size)
         for i, level in enumerate(coarse, start=1):
@@ -474,11 +475,11 @@ class ALIKED:
 
     @classmethod
     def from_options(
-        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False,
-        detection_threshold: float | None = None,
+        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | os.PathLike[str] | None = None,
+        colour: bool = False, detection_threshold: float | None = None,
     ) -> "ALIKED":
         """Registry constructor; a `detection_threshold` of None keeps the reference's 0.2."""
-        threshold = {} if detection_threshold is None else {"detection_threshold": detection_threshold}
+        threshold: dict[str, Any] = {} if detection_threshold is None else {"detection_threshold": detection_threshold}
         return cls.from_weights(weights, max_keypoints=max_keypoints, device=device, colour=colour, **threshold)
 
     def _network_input(self, image: LoadedImage) -> torch.Tensor:
@@ -509,12 +510,12 @@ class ALIKED:
             # same round trip keeps float rounding, and so descriptor patches, identical.
             wh = torch.tensor([w - 1, h - 1], device=self.device)
             normalised = refine_keypoints(scores, xy, r) / wh * 2 - 1
-            values = F.grid_sample(
+            sampled = F.grid_sample(
                 scores[None, None], normalised.view(1, 1, -1, 2), mode="bilinear", align_corners=True
             )[0, 0, 0]
             descriptors = self.net.desc_head(features, normalised)
             pixels = (wh * (normalised + 1) / 2.0).cpu().numpy()
-            values, descriptors = values.cpu().numpy(), descriptors.cpu().numpy()
+            values, descriptors = sampled.cpu().numpy(), descriptors.cpu().numpy()
         order = rank_keypoints(pixels, values)
         return Features(
             image.to_original(pixels[order]).astype(np.float32),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -43,13 +44,17 @@ class Features:
 class Extractor(Protocol):
     """Turns a loaded image into Features (coordinates in original pixels).
 
-    Each implementation also offers the classmethod
-    `from_options(max_keypoints=..., device=..., weights=...)`, which the registry in
-    `impcli.features` calls; options a type has no use for are ignored.
+    `from_options` is the constructor the registry in `impcli.features` calls; options a type
+    has no use for are ignored.
     """
 
     name: str
     descriptor_dim: int
+
+    @classmethod
+    def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu",
+                     weights: str | os.PathLike[str] | None = None, colour: bool = False,
+                     detection_threshold: float | None = None) -> Extractor: ...
 
     def extract(self, image: LoadedImage) -> Features: ...
 

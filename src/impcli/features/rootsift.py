@@ -7,6 +7,7 @@ original histograms with the Hellinger kernel, which matches better than plain S
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -49,7 +50,7 @@ class RootSIFT:
         self.sigma = float(sigma)
 
     @classmethod
-    def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None,
+    def from_options(cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: object = None,
                      colour: bool = False, detection_threshold: float | None = None) -> "RootSIFT":
         """Registry constructor; SIFT runs on the CPU on grey images, has no weights and ranks by
         response, so the other options are ignored."""
@@ -58,7 +59,7 @@ class RootSIFT:
     def _sift(self, nfeatures: int = 0) -> cv2.SIFT:
         # Precise upscaling: the default 2x upsampling of the first octave shifts every
         # keypoint by +0.25 pixel (more after our resize), a bias that reaches the pose.
-        return cv2.SIFT_create(
+        return cv2.SIFT.create(
             nfeatures=nfeatures,
             nOctaveLayers=self.n_octave_layers,
             contrastThreshold=self.contrast_threshold,
@@ -144,7 +145,7 @@ def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, 
     return root.astype(np.float32), valid
 
 
-def _geometry(keypoints: "list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...]") -> tuple[np.ndarray, np.ndarray]:
+def _geometry(keypoints: "Sequence[cv2.KeyPoint]") -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) positions and (N,) responses of OpenCV keypoints."""
     xy = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
     response = np.array([k.response for k in keypoints], np.float32)
@@ -168,7 +169,7 @@ def _nothing(dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, dim), np.float32)
 
 
-def _detection_order(keypoints: "list[cv2.KeyPoint] | tuple[cv2.KeyPoint, ...]", xy: np.ndarray,
+def _detection_order(keypoints: "Sequence[cv2.KeyPoint]", xy: np.ndarray,
                      response: np.ndarray) -> np.ndarray:
     """The order OpenCV's SIFT `detect` returns keypoints in (it sorts them to remove exact
     duplicates): x, y ascending, then size descending, angle ascending, response and octave

@@ -214,8 +214,8 @@ class SuperPoint:
 
     @classmethod
     def from_options(
-        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | None = None, colour: bool = False,
-        detection_threshold: float | None = None,
+        cls, max_keypoints: int | None = 2048, device: str = "cpu", weights: str | os.PathLike[str] | None = None,
+        colour: bool = False, detection_threshold: float | None = None,
     ) -> "SuperPoint":
         """Registry constructor; SuperPoint reads grey images only, so `colour` is ignored, and a
         `detection_threshold` of None keeps the published 0.005."""

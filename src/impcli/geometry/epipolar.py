@@ -288,13 +288,13 @@ class _SmallestEigenvector(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, A: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(ctx, A: torch.Tensor) -> torch.Tensor:
         eigenvalues, eigenvectors = torch.linalg.eigh(A)
         ctx.save_for_backward(eigenvalues, eigenvectors)
         return eigenvectors[..., :, 0]
 
     @staticmethod
-    def backward(ctx, grad_v: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def backward(ctx, grad_v: torch.Tensor) -> torch.Tensor:
         eigenvalues, V = ctx.saved_tensors
         gap = eigenvalues[..., :1] - eigenvalues  # lambda0 - lambda_i <= 0
         resolution = 100.0 * torch.finfo(V.dtype).eps

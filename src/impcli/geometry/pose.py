@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import ImpError
 
@@ -95,7 +96,7 @@ def default_intrinsics(width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
-def intrinsics_from_array(K: np.ndarray) -> np.ndarray:
+def intrinsics_from_array(K: ArrayLike) -> np.ndarray:
     """Validate a 3x3 camera matrix (or 9 numbers, row-major) and return it as float64.
 
     Accepts [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; a matrix scaled so that

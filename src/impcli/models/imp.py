@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import torch
 from torch import nn
@@ -127,8 +127,8 @@ class KeypointEncoder(nn.Module):
         super().__init__()
         self.encoder = mlp([3, *layers, dim])
         # Zero at initialisation: the network starts from the descriptors themselves.
-        nn.init.zeros_(self.encoder[-1].weight)
-        nn.init.zeros_(self.encoder[-1].bias)
+        nn.init.zeros_(cast(nn.Linear, self.encoder[-1]).weight)
+        nn.init.zeros_(cast(nn.Linear, self.encoder[-1]).bias)
 
     def forward(self, kpts_normalized: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
         return self.encoder(torch.cat([kpts_normalized, scores.unsqueeze(-1)], -1))
@@ -335,8 +335,8 @@ class MessagePass(nn.Module):
         self.merge = nn.Linear(dim, dim)
         self.mlp = mlp([2 * dim, 2 * dim, dim])
         # A residual branch that starts at zero: an untrained block is the identity.
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.zeros_(self.mlp[-1].bias)
+        nn.init.zeros_(cast(nn.Linear, self.mlp[-1]).weight)
+        nn.init.zeros_(cast(nn.Linear, self.mlp[-1]).bias)
 
     def values(self, source: torch.Tensor) -> torch.Tensor:
         """V(source) split into heads: (B, H, M, D/H)."""
@@ -356,6 +356,7 @@ class MessagePass(nn.Module):
                 and not torch.is_autocast_enabled(x.device.type)):
             return x + self.mlp(torch.cat([x, self.merge(message.view(b, n, d))], -1))
         first, norm, relu, last = self.mlp
+        first = cast(nn.Linear, first)  # mlp(): Linear, LayerNorm, ReLU, Linear
         w_x, w_m = first.weight[:, :d], first.weight[:, d:]
         hidden = torch.addmm(torch.addmv(first.bias, w_m, self.merge.bias), x.reshape(b * n, d), w_x.t())
         hidden.addmm_(message, (w_m @ self.merge.weight).t())
@@ -402,7 +403,7 @@ class SharedAttention(nn.Module):
         if fast and key_scores and fused_key_scores_pay(q0):
             return self._with_fused_key_scores(x0, x1, (q0, k0), (q1, k1))
         if fast and not probabilities:
-            for message_pass in self.passes:
+            for message_pass in cast("list[MessagePass]", self.passes):
                 x0, x1 = message_pass.fused(x0, src0, q0, k0), message_pass.fused(x1, src1, q1, k1)
                 src0, src1 = (x1, x0) if self.cross else (x0, x1)
             return x0, x1, None, None
@@ -413,15 +414,18 @@ class SharedAttention(nn.Module):
             out1 = workspace.take("attention1", (b, h, q1.shape[2], aligned(k1.shape[2])), q1.dtype, q1.device)
         a0 = self.attention.probabilities(q0, k0, fast, out0)
         a1 = self.attention.probabilities(q1, k1, fast, out1)
-        for message_pass in self.passes:
+        for message_pass in cast("list[MessagePass]", self.passes):
             x0, x1 = message_pass(x0, src0, a0, fast), message_pass(x1, src1, a1, fast)
             src0, src1 = (x1, x0) if self.cross else (x0, x1)
         return x0, x1, a0, a1
 
-    def _with_fused_key_scores(self, x0, x1, qk0, qk1):
+    def _with_fused_key_scores(
+        self, x0: torch.Tensor, x1: torch.Tensor, qk0: tuple[torch.Tensor, torch.Tensor],
+        qk1: tuple[torch.Tensor, torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """`forward` for key_scores with fused kernels: the first pass also yields the scores."""
         src0, src1 = (x1, x0) if self.cross else (x0, x1)
-        first, *rest = self.passes
+        first, *rest = cast("list[MessagePass]", self.passes)
         m0, s0 = fused_key_scores(*qk0, first.values(src0))
         m1, s1 = fused_key_scores(*qk1, first.values(src1))
         x0, x1 = first.update(x0, m0, fast=True), first.update(x1, m1, fast=True)
@@ -486,8 +490,9 @@ def _discard(_: torch.Tensor | None) -> None:
 
 
 def _reduced(apply: Callable[[torch.Tensor], Any], attention: torch.Tensor | None) -> Any:
-    """`apply` of an attention matrix; key scores (N,) that a fused layer made are kept as they are."""
-    return attention if attention is not None and attention.dim() == 1 else apply(attention)
+    """`apply` of an attention matrix; key scores (N,) that a fused layer made are kept as they are,
+    and None (no matrix was formed) stays None."""
+    return attention if attention is None or attention.dim() == 1 else apply(attention)
 
 
 class MatchAssignment(nn.Module):

@@ -97,7 +97,7 @@ def estimate_pose(
     """
     if (K0 is None) != (K1 is None):
         raise ValueError("give both K0 and K1, or neither")
-    if K0 is not None:
+    if K0 is not None and K1 is not None:
         geometry = estimate_essential(x0, x1, K0, K1, threshold_px=threshold_px, confidence=confidence)
         if refine:
             geometry = refined(geometry, x0, x1, K0, K1, threshold_px)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Protocol, Union
+from typing import Any, Iterator, Protocol, TypeVar, Union
 
 import numpy as np
 import torch
@@ -48,9 +48,11 @@ class LoopOutcome:
 #: A network's per-image state between blocks: one tensor, or a tuple of them, each with the
 #: keypoints on axis -2 (IMP: features (1, N, D); LightGlue's adds its encodings (2, 1, 1, N, d)).
 ImageState = Union[torch.Tensor, tuple[torch.Tensor, ...]]
+#: One network's state type (IMP's: a Tensor); its blocks take back only what its `encode` gives.
+State = TypeVar("State", bound=ImageState)
 
 
-class LoopNetwork(Protocol):
+class LoopNetwork(Protocol[State]):
     """What the loop needs of a network (`models.imp.IMP` is one): three methods and a config
     with `num_blocks` and `match_threshold`. Pure: no state between calls."""
 
@@ -59,14 +61,14 @@ class LoopNetwork(Protocol):
     def parameters(self) -> Iterator[torch.nn.Parameter]: ...
 
     def encode(self, kpts: torch.Tensor, scores: torch.Tensor, descriptors: torch.Tensor,
-               size: torch.Tensor) -> ImageState:
+               size: torch.Tensor) -> State:
         """The state block 0 reads: keypoints (1, N, 2) px, scores (1, N), descriptors (1, N, D), size (1, 2)."""
 
-    def block(self, index: int, x0: ImageState, x1: ImageState, reduce: KeyScores | None, fast: bool,
-              workspace: Workspace) -> tuple[ImageState, ImageState, BlockAttention]:
+    def block(self, index: int, x0: State, x1: State, reduce: KeyScores | None, fast: bool,
+              workspace: Workspace) -> tuple[State, State, BlockAttention]:
         """Block `index` on both states; the attention, reduced by `reduce` (None: not kept), feeds pooling."""
 
-    def assign(self, index: int, x0: ImageState, x1: ImageState, *, fast: bool, workspace: Workspace,
+    def assign(self, index: int, x0: State, x1: State, *, fast: bool, workspace: Workspace,
                accumulate: torch.dtype) -> torch.Tensor:
         """The log assignment (1, m+1, n+1) of block `index`, dustbins last."""
 
@@ -157,7 +159,7 @@ def _pose_has_converged(previous: PoseEstimate | None, estimate: PoseEstimate,
     """The paper's stop test: R and t moved less than theta_P since the previous block.
 
     Returns (stop, the change in degrees; None where either pose has no R)."""
-    if previous is None or estimate.R is None or previous.R is None:
+    if previous is None or previous.R is None or previous.t is None or estimate.R is None or estimate.t is None:
         return False, None
     d_rot, d_trans = pose_change(previous.R, previous.t, estimate.R, estimate.t)
     change = float(max(d_rot, d_trans))
@@ -321,6 +323,7 @@ class _Loop:
         cur1 = torch.from_numpy(f1.keypoints).to(self.device)[state.keep1]
         gate = self.opts.guided_threshold * max(*f0.image_size, *f1.image_size)
         # A guide always has an F (_guides_better takes only estimates that succeeded).
+        assert state.guide.geometry.F is not None
         state.pairs, state.scores = _pairs(*pose_guided_matches(
             state.log_p, cur0, cur1, state.guide.geometry.F, gate, self.theta_m, self.opts.guided_renormalize,
             self.fast, self.workspace, self.accumulate))

@@ -113,7 +113,8 @@ class Matcher:
         result = self.match_features(feats0, feats1, K0, K1)
         result.timing["extract_s"] = t_extract
         result.timing["total_s"] = t_extract + result.timing["match_s"]
-        result.paths = tuple(str(p) if isinstance(p, (str, os.PathLike)) else None for p in (image0, image1))
+        path0, path1 = (str(p) if isinstance(p, (str, os.PathLike)) else None for p in (image0, image1))
+        result.paths = (path0, path1)
         return result
 
     @contextlib.contextmanager

@@ -118,7 +118,7 @@ def diagnose(x0: np.ndarray, x1: np.ndarray, geometry: TwoViewGeometry, threshol
     if homography.H is not None:
         explained = float(np.mean(_transfer_error(homography.H, p0, p1) <= limit))
     calibrated = K0 is not None and K1 is not None
-    if explained >= EXPLAINED and calibrated:
+    if explained >= EXPLAINED and calibrated and homography.H is not None:
         K0, K1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
         R = geometry.R if geometry.R is not None else _rotation_of(homography.H, K0, K1)
         rotated = float(np.mean(_transfer_error(K1 @ R @ np.linalg.inv(K0), p0, p1) <= limit))

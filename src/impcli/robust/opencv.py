@@ -155,10 +155,10 @@ def estimate_fundamental(
     if flag is not None:
         return _failure(num, flag)
     try:
-        F, mask = cv2.findFundamentalMat(x0, x1, _method(method), float(threshold_px), confidence, int(max_iters))
+        found, mask = cv2.findFundamentalMat(x0, x1, _method(method), float(threshold_px), confidence, int(max_iters))
     except cv2.error:
         return _failure(num, ESTIMATOR_FAILED)
-    F = _first_solution(F)
+    F = _first_solution(found)
     if F is None:
         return _failure(num, ESTIMATOR_FAILED)
     inliers = _mask(mask, num)
@@ -203,11 +203,11 @@ def estimate_essential(
     focal = float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
     eye = np.eye(3)
     try:
-        E, mask = cv2.findEssentialMat(
+        found, mask = cv2.findEssentialMat(
             n0, n1, eye, method=_method(method), prob=confidence, threshold=threshold_px / focal,
             maxIters=int(max_iters),
         )
-        E = _first_solution(E)
+        E = _first_solution(found)
         if E is None:
             return _failure(num, ESTIMATOR_FAILED)
         inliers = _mask(mask, num)
@@ -247,12 +247,12 @@ def estimate_homography(
     if flag is not None:
         return _failure(num, flag)
     try:
-        H, mask = cv2.findHomography(
+        found, mask = cv2.findHomography(
             x0, x1, _method(method), float(threshold_px), maxIters=int(max_iters), confidence=confidence
         )
     except cv2.error:
         return _failure(num, ESTIMATOR_FAILED)
-    H = _first_solution(H)
+    H = _first_solution(found)
     if H is None or abs(H[2, 2]) < 1e-12 * np.abs(H).max():
         return _failure(num, ESTIMATOR_FAILED)
     inliers = _mask(mask, num)

@@ -187,9 +187,9 @@ def split_pairs(pairs: Sequence[PairRef], holdout: float, seed: int = 0, tries: 
             while len(taken) < k:
                 taken.add(max((n for n in images if n not in taken),
                               key=lambda n: (sum(links[n].get(t, 0) for t in taken), -rank[n])))
-            held = sum(p.name0 in taken and p.name1 in taken for p in scene_pairs)
-            train = sum(p.name0 not in taken and p.name1 not in taken for p in scene_pairs)
-            score = (held + train, held)
+            n_held = sum(p.name0 in taken and p.name1 in taken for p in scene_pairs)
+            n_train = sum(p.name0 not in taken and p.name1 not in taken for p in scene_pairs)
+            score = (n_held + n_train, n_held)
             if best is None or score > best[0]:
                 best = (score, sorted(taken))
         assert best is not None
@@ -630,7 +630,7 @@ def _write_pairs(folder: Path, items: list[dict], scenes: list[str], cfg: Finetu
     records = []
     for seed, (item, scene) in enumerate(zip(items, scenes)):
         f0, f1 = (Features(item[f"keypoints{v}"], item[f"scores{v}"], item[f"descriptors{v}"],
-                           tuple(int(x) for x in item[f"image_size{v}"])) for v in (0, 1))
+                           (int(item[f"image_size{v}"][0]), int(item[f"image_size{v}"][1]))) for v in (0, 1))
         records.append({"seed": seed, "kind": scene[:16], "f0": f0, "f1": f1, "K0": item["K0"], "K1": item["K1"],
                         "R": item["R"], "t": item["t"], "matches": item["matches"], "unmatched0": item["unmatched0"],
                         "unmatched1": item["unmatched1"]})

@@ -39,7 +39,7 @@ def assignment_nll(
         terms.append(-neg.mean())
     if not terms:
         return log_p.sum() * 0.0
-    return sum(terms) / len(terms)
+    return torch.stack(terms).sum() / len(terms)
 
 
 def _align_sign(f: torch.Tensor, f_gt: torch.Tensor) -> torch.Tensor:

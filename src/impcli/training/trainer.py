@@ -326,7 +326,7 @@ def relative_paths(fields: dict, run: Path) -> dict:
     def relative(path: str) -> str:
         return Path(os.path.relpath(Path(path).absolute(), run.absolute())).as_posix()
 
-    out = {}
+    out: dict[str, object] = {}
     for key, value in fields.items():
         if key == "out_dir" and value is not None:
             out[key] = Path(value).name

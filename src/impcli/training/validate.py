@@ -105,6 +105,7 @@ def validate(weights: str | None, val_dir: str, num_pairs: int = 200, threads: i
         method = _baseline_method(baseline, val_dir, options)
         features, blocks = method.options.features, False
     else:
+        assert weights is not None  # exactly one of weights, baseline (checked above)
         method = _learned_method(weights, val_dir, options)
         model = method.matcher.model
         features = model.config.features

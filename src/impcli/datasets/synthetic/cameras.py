@@ -82,6 +82,7 @@ class CameraRange:
 
 def _first_camera_centre(rng: np.random.Generator, scene: Scene) -> np.ndarray:
     if scene.kind == "room":
+        assert scene.bounds is not None  # a room scene has walls (layouts._room_scene)
         lo, hi = scene.bounds
         return np.array([rng.uniform(lo[0] + 0.5, hi[0] - 0.5), -rng.uniform(1.0, 1.9), rng.uniform(lo[2] + 0.5, hi[2] - 0.5)])
     if scene.kind == "boxes":

@@ -133,7 +133,8 @@ def _room_scene(rng: np.random.Generator, bank: TextureBank, focal_hint: float) 
 def _boxes_scene(rng: np.random.Generator, bank: TextureBank, focal_hint: float) -> Scene:
     """A few boxes (some stacked) on a floor, inside a large hall that fills the background."""
     b = _SceneBuilder(rng, bank, focal_hint)
-    solids, boxes = [], []
+    solids: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    boxes: list[int] = []
     for _ in range(int(rng.integers(1, 5))):
         half = rng.uniform(0.15, 0.75, 3)
         rot = _yaw(rng.uniform(-np.pi, np.pi))

@@ -44,14 +44,14 @@ def camera_response(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     r = rng.random()
     if r < 0.2:
         sigma = rng.uniform(0.9, 2.0)  # defocus
-    img = cv2.GaussianBlur(img, (0, 0), sigma)
+    img = np.asarray(cv2.GaussianBlur(img, (0, 0), sigma), np.float32)  # float32 in and out
     if r > 0.9:  # motion blur
         length = int(rng.integers(3, 10))
         k = np.zeros((length, length), np.float32)
         k[length // 2, :] = 1.0 / length
         rot = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), rng.uniform(0, 180), 1.0)
-        k = cv2.warpAffine(k, rot, (length, length))
-        img = cv2.filter2D(img, -1, k / max(k.sum(), 1e-6))
+        k = np.asarray(cv2.warpAffine(k, rot, (length, length)), np.float32)
+        img = np.asarray(cv2.filter2D(img, -1, k / max(k.sum(), 1e-6)), np.float32)
     # Mostly luminance noise (demosaicing correlates the channels), and one draw per pixel is cheap.
     noise = rng.standard_normal((h, w, 1), dtype=np.float32)
     noise *= np.float32(rng.uniform(1.0, 8.0))  # in 8-bit levels
@@ -64,6 +64,6 @@ def camera_response(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     if rng.random() < 0.7:
         quality = int(rng.integers(30, 96))
         ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
-        if ok:
-            out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+        if ok and (decoded := cv2.imdecode(buf, cv2.IMREAD_COLOR)) is not None:
+            out = np.ascontiguousarray(decoded[..., ::-1])
     return out

@@ -213,8 +213,8 @@ def render_view(scene: Scene, cam: Camera, w: int, h: int, lighting: Lighting,
         warped = cv2.warpPerspective(tex, H_roi, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                      borderMode=plane.texture.border)
         shade = _shading(pv, cam, lighting, inv[y0:y1, x0:x1], mask)
-        colour = warped * plane.tint.astype(np.float32)
-        colour *= shade[..., None] if np.ndim(shade) else shade
+        colour = np.asarray(warped, np.float32) * plane.tint.astype(np.float32)
+        colour *= shade[..., None] if isinstance(shade, np.ndarray) else shade
         np.copyto(out[y0:y1, x0:x1], colour, where=mask[..., None])
     depth = np.where(ids >= 0, 1.0 / np.maximum(inv, 1e-12), 0.0).astype(np.float32)
     return out, depth
