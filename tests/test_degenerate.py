@@ -184,3 +184,48 @@ def test_rank_one_is_judged_on_the_normalised_F():
     rank_one = backend.TwoViewGeometry(inliers=np.ones(len(x0), bool), F=np.outer(u[:, 0], vt[0]))
     degeneracy = diagnose(x0, x1, rank_one, THRESHOLD)
     assert degeneracy is not None and degeneracy.flag == RANK_ONE_F and degeneracy.drops == ("F",)
+
+
+# --- one final geometry for every method (issue 41.3) -------------------------------------------
+
+
+@pytest.mark.parametrize("baseline", ["mnn", "nnrt"])
+def test_a_degenerate_pair_gets_the_same_flag_from_the_matcher_and_a_baseline(herzjesu, baseline):
+    """An image against itself: IMP (through the Matcher) and a baseline say zero_baseline alike."""
+    from impcli.evaluation.methods import BaselineMethod, parse_method
+    from impcli.pipeline.matcher import Matcher
+
+    matcher = Matcher(max_keypoints=256, resize=320, threads=1)
+    feats = matcher.extract(herzjesu[0])
+    Ks = (K, K)
+    learned = matcher.match_features(feats, feats, *Ks)
+    outcome = BaselineMethod(parse_method(baseline), matcher.options, "cpu").match(feats, feats, *Ks)
+    flag = f"degenerate:{ZERO_BASELINE}"
+    assert flag in learned.flags and flag in outcome.flags
+    assert learned.t is None and outcome.t is None  # and neither reports a translation
+
+
+def test_the_plain_final_estimator_is_opencv_ransac_on_the_same_matches():
+    """final_estimator="opencv": findEssentialMat (RANSAC, 0.5 px / f, 0.99999) then recoverPose."""
+    from impcli.geometry.epipolar import pixels_to_normalized
+    from impcli.pipeline.geometry import final_geometry
+    from impcli.pipeline.options import MatcherOptions
+
+    x0, x1 = scene(rotation([0.3, 1, 0.1], 10), [-1.0, 0.1, 0.2], seed=6)
+    x1[:60] = np.random.default_rng(6).uniform([0, 0], SIZE, (60, 2))  # outliers
+    n0, n1 = pixels_to_normalized(x0, K), pixels_to_normalized(x1, K)
+    cv2.setRNGSeed(0)
+    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=0.5 / K[0, 0])
+    _, R, t, _ = cv2.recoverPose(E[:3], n0, n1, np.eye(3), mask=mask)
+    cv2.setRNGSeed(0)
+    plain = final_geometry(x0, x1, SIZE, SIZE, K, K, MatcherOptions(final_estimator="opencv"))
+    np.testing.assert_allclose(plain.geometry.R, R, atol=1e-9)
+    np.testing.assert_allclose(plain.geometry.t, t.ravel() / np.linalg.norm(t), atol=1e-9)
+    ours = final_geometry(x0, x1, SIZE, SIZE, K, K, MatcherOptions())
+    assert not plain.flags and not ours.flags and ours.geometry.has_pose
+    # Without intrinsics there is no pose to take from OpenCV: both give the same F.
+    cv2.setRNGSeed(0)
+    f_plain = final_geometry(x0, x1, SIZE, SIZE, None, None, MatcherOptions(final_estimator="opencv"))
+    cv2.setRNGSeed(0)
+    f_ours = final_geometry(x0, x1, SIZE, SIZE, None, None, MatcherOptions())
+    np.testing.assert_allclose(f_plain.geometry.F, f_ours.geometry.F)

@@ -21,7 +21,6 @@ from impcli.robust import (
     estimate_essential,
     estimate_fundamental,
     estimate_homography,
-    scaled_threshold,
 )
 from impcli.robust import opencv as backend
 
@@ -119,9 +118,12 @@ def test_homography_on_a_plane_with_outliers():
     assert np.mean(geo.inliers == truth) >= 0.95
 
 
-def test_scaled_threshold():
-    assert scaled_threshold(640, 480) == pytest.approx(1.0)
-    assert scaled_threshold(1200, 1600, px_at_640=0.5) == pytest.approx(1.25)
+def test_the_threshold_scales_with_the_larger_image():
+    from impcli.pipeline.geometry import ransac_threshold_px
+
+    assert ransac_threshold_px((640, 480), (640, 480), 1.0) == pytest.approx(1.0)
+    assert ransac_threshold_px((1200, 1600), (640, 480), 0.5) == pytest.approx(1.25)
+    assert ransac_threshold_px((640, 480), (1200, 1600), 0.5) == pytest.approx(1.25)
 
 
 # --------------------------------------------------------------------------------------

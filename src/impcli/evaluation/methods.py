@@ -23,7 +23,7 @@ from ..features.base import Features, wants_colour
 from ..io.images import load_image
 from ..models.imp import IMP
 from ..models.nearest_neighbor import mutual_nn, nn_ratio
-from ..pipeline.geometry import estimate_pose, ransac_threshold_px
+from ..pipeline.geometry import final_geometry
 from ..pipeline.matcher import Matcher
 from ..pipeline.options import MatcherOptions
 
@@ -140,7 +140,7 @@ class LearnedMethod:
 
 
 class BaselineMethod:
-    """Mutual NN or NN + ratio test, then the same robust estimator as the Matcher."""
+    """Mutual NN or NN + ratio test, then the Matcher's final geometry (``final_geometry``)."""
 
     def __init__(self, spec: MethodSpec, options: MatcherOptions, device: str):
         self.spec = spec
@@ -163,14 +163,8 @@ class BaselineMethod:
         flags: list[str] = []
         if K0 is not None and K1 is not None:
             x0, x1 = f0.keypoints[matches[:, 0]], f1.keypoints[matches[:, 1]]
-            threshold = ransac_threshold_px(f0.image_size, f1.image_size, self.options.ransac_threshold)
-            estimate = estimate_pose(
-                x0, x1, f0.image_size, f1.image_size, K0, K1, threshold, self.options.ransac_confidence,
-                refine=self.options.refine_pose,
-            )
-            R, t = estimate.geometry.R, estimate.geometry.t
-            if estimate.geometry.flag:
-                flags.append(f"no_geometry:{estimate.geometry.flag}")
+            final = final_geometry(x0, x1, f0.image_size, f1.image_size, K0, K1, self.options)
+            R, t, flags = final.geometry.R, final.geometry.t, final.flags
         return Outcome(matches, R, t, 0, time.perf_counter() - start, flags)
 
 

@@ -4,12 +4,13 @@ The one entry point of the pipeline (and of the evaluation's baselines) to the r
 estimators. With intrinsics, E comes first and F falls back to a direct estimate when E
 fails, so a calibrated pair still gets its F. Without intrinsics a pinhole prior gives R and
 t for the early-stop test only; those are never reported as the user's pose. The final
-estimate is then checked for degenerate configurations (``robust.degeneracy``).
+estimate (``final_geometry``, the one every method of an evaluation reports) is then checked
+for degenerate configurations (``robust.degeneracy``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -19,6 +20,13 @@ from ..geometry.pose import default_intrinsics
 from ..robust import TwoViewGeometry, estimate_essential, estimate_fundamental
 from ..robust.degeneracy import Degeneracy, diagnose
 from ..robust.refine import refine_relative_pose
+from .options import MatcherOptions
+
+# The plain OpenCV estimate (final_estimator="opencv", issue 39): cv2.findEssentialMat with
+# RANSAC on normalised points, 0.5 px over the mean focal length, OpenCV's default iterations.
+PLAIN_THRESHOLD_PX = 0.5
+PLAIN_CONFIDENCE = 0.99999
+PLAIN_MAX_ITERS = 1000
 
 
 @dataclass
@@ -36,7 +44,13 @@ class PoseEstimate:
 
 
 def ransac_threshold_px(size0: tuple[int, int], size1: tuple[int, int], px_at_640: float) -> float:
-    """The estimator threshold in original pixels: px_at_640 scaled with the larger image."""
+    """The estimator threshold in original pixels: ``px_at_640 * max(w, h) / 640`` over both images.
+
+    Keypoint localisation error is roughly constant at the resolution features are detected
+    at, so in the coordinates handed to the estimator it grows with the image size. The
+    reference, 1 px at 640 px, is SuperGlue's evaluation protocol. (The one threshold scaler:
+    the estimators in ``robust`` take pixels as given.)
+    """
     return px_at_640 * max(max(size0), max(size1)) / 640.0
 
 
@@ -84,6 +98,8 @@ def estimate_pose(
     confidence: float,
     fall_back_to_F: bool = True,
     refine: bool = False,
+    method: str = "accurate",
+    max_iters: int = 10000,
 ) -> PoseEstimate:
     """F by MAGSAC++ (and E, R, t when K0 and K1 are known); never raises on degenerate input.
 
@@ -93,12 +109,14 @@ def estimate_pose(
     between blocks passes False: its estimates test convergence and gate pooling, which a
     pose-less F cannot do for the convergence test, and which the shipped figures were
     measured without. `refine` refits a calibrated pose on all its inliers (``refined``): the
-    final estimate does, the loop's convergence tests do not.
+    final estimate does, the loop's convergence tests do not. `method` and `max_iters` are
+    the calibrated estimator's (``robust.estimate_essential``).
     """
     if (K0 is None) != (K1 is None):
         raise ValueError("give both K0 and K1, or neither")
     if K0 is not None:
-        geometry = estimate_essential(x0, x1, K0, K1, threshold_px=threshold_px, confidence=confidence)
+        geometry = estimate_essential(x0, x1, K0, K1, threshold_px=threshold_px, confidence=confidence,
+                                      method=method, max_iters=max_iters)
         if refine:
             geometry = refined(geometry, x0, x1, K0, K1, threshold_px)
         if geometry.F is not None or not fall_back_to_F:
@@ -128,3 +146,46 @@ def without_degeneracy(geometry: TwoViewGeometry, x0: np.ndarray, x1: np.ndarray
     if degeneracy.R is not None:
         changes["R"] = degeneracy.R
     return replace(geometry, **changes), degeneracy
+
+
+@dataclass
+class FinalGeometry:
+    """The geometry a method reports for a pair, with the flags (and their reasons) it raised."""
+
+    geometry: TwoViewGeometry
+    flags: list[str] = field(default_factory=list)
+    reasons: dict[str, str] = field(default_factory=dict)
+
+
+def final_geometry(x0: np.ndarray, x1: np.ndarray, size0: tuple[int, int], size1: tuple[int, int],
+                   K0: np.ndarray | None, K1: np.ndarray | None, options: MatcherOptions) -> FinalGeometry:
+    """The reported geometry from a method's final matches: the same for IMP, EIMP and baselines.
+
+    A robust estimate (``estimate_pose``; E falls back to a direct F), the refit when
+    `options.refine_pose`, then the degeneracy check. `options.final_estimator` "opencv" takes
+    the plain OpenCV RANSAC instead for the calibrated estimate (no refit), everything after
+    unchanged. Flags: "degenerate:<case>" (with its reason), "no_geometry[:<why>]", or
+    "essential_<why>" when F is the direct estimate.
+    """
+    threshold = ransac_threshold_px(size0, size1, options.ransac_threshold)
+    if options.final_estimator == "opencv" and K0 is not None:
+        threshold = PLAIN_THRESHOLD_PX
+        estimate = estimate_pose(x0, x1, size0, size1, K0, K1, threshold, PLAIN_CONFIDENCE,
+                                 method="ransac", max_iters=PLAIN_MAX_ITERS)
+    else:
+        estimate = estimate_pose(x0, x1, size0, size1, K0, K1, threshold, options.ransac_confidence,
+                                 refine=options.refine_pose)
+    # A model can fit and determine nothing (the same image twice, a pure rotation): say so.
+    geometry, degeneracy = without_degeneracy(estimate.geometry, x0, x1, threshold, K0, K1)
+    final = FinalGeometry(geometry)
+    if degeneracy is not None:
+        flag = f"degenerate:{degeneracy.flag}"
+        final.flags.append(flag)
+        final.reasons[flag] = degeneracy.reason
+    elif geometry.F is None:
+        final.flags.append("no_geometry" if not geometry.flag else f"no_geometry:{geometry.flag}")
+    elif geometry.flag:
+        # "essential_<reason>": E failed, F is the direct estimate. (A degenerate pair says
+        # why instead: its E fails because of the degeneracy.)
+        final.flags.append(geometry.flag)
+    return final

@@ -20,7 +20,7 @@ from ..geometry.pose import implausible_camera
 from ..io.images import load_image
 from ..models.imp import IMP, load_model
 from ..weights import resolve_weights
-from .geometry import estimate_pose, ransac_threshold_px, without_degeneracy
+from .geometry import final_geometry
 from .iterative import run_loop
 from .options import MatcherOptions
 from .result import MatchResult
@@ -165,21 +165,9 @@ class Matcher:
         # The final geometry comes from the final matches.
         x0 = feats0.keypoints[matches[:, 0]] if len(matches) else np.zeros((0, 2), np.float32)
         x1 = feats1.keypoints[matches[:, 1]] if len(matches) else np.zeros((0, 2), np.float32)
-        threshold = ransac_threshold_px(feats0.image_size, feats1.image_size, self.options.ransac_threshold)
-        final = estimate_pose(x0, x1, feats0.image_size, feats1.image_size, K0, K1, threshold,
-                              self.options.ransac_confidence, refine=self.options.refine_pose)
-        # A model can fit and determine nothing (the same image twice, a pure rotation): say so.
-        g, degeneracy = without_degeneracy(final.geometry, x0, x1, threshold, K0, K1)
-        reasons: dict[str, str] = {}
-        if degeneracy is not None:
-            flags.append(f"degenerate:{degeneracy.flag}")
-            reasons[flags[-1]] = degeneracy.reason
-        elif g.F is None:
-            flags.append("no_geometry" if not g.flag else f"no_geometry:{g.flag}")
-        elif g.flag:
-            # "essential_<reason>": E failed, F is the direct estimate. (A degenerate pair says
-            # why instead: its E fails because of the degeneracy.)
-            flags.append(g.flag)
+        final = final_geometry(x0, x1, feats0.image_size, feats1.image_size, K0, K1, self.options)
+        g, reasons = final.geometry, final.reasons
+        flags += final.flags
         inliers = g.inliers  # all False when no model fitted
         return MatchResult(
             keypoints0=feats0.keypoints,

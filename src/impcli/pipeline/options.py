@@ -24,6 +24,7 @@ CANDIDATES = ("best_match", "matchability")
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "fp32", "bf16")
 KERNELS = ("fast", "reference")
+FINAL_ESTIMATORS = ("impcli", "opencv")
 
 
 def option(
@@ -159,6 +160,11 @@ class MatcherOptions:
     # strecha_wide and rgbd by 0.6 and 1.3 (README, Accuracy).
     refine_pose: bool = option(True, "With intrinsics: refit the final R, t on all inliers (robust Sampson "
                                      "least squares).", off_help="Report the robust estimator's R, t as it is.")
+    # issue 39: the reported pose against a plain OpenCV RANSAC on the same matches.
+    final_estimator: str = option(
+        "impcli", "With intrinsics, the final pose: impcli (GC-RANSAC at --ransac-threshold, refit when "
+                  "refine_pose) or opencv (plain RANSAC, 0.5 px over the mean focal length, confidence "
+                  "0.99999, recoverPose, no refit).", choices=FINAL_ESTIMATORS)
 
     def __post_init__(self) -> None:
         if self.resize == 0:

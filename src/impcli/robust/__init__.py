@@ -13,7 +13,6 @@ from .opencv import (
     estimate_essential,
     estimate_fundamental,
     estimate_homography,
-    scaled_threshold,
 )
 
 __all__ = [
@@ -26,5 +25,4 @@ __all__ = [
     "estimate_essential",
     "estimate_fundamental",
     "estimate_homography",
-    "scaled_threshold",
 ]

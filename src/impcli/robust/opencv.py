@@ -68,16 +68,6 @@ class TwoViewGeometry:
         return self.R is not None and self.t is not None
 
 
-def scaled_threshold(width: int, height: int, px_at_640: float = 1.0) -> float:
-    """A pixel threshold proportional to the image's long side: ``px_at_640 * max(w, h) / 640``.
-
-    Keypoint localisation error is roughly constant at the resolution features are detected
-    at, so in the coordinates handed to the estimator it grows with the image size. The
-    reference, 1 px at 640 px, is SuperGlue's evaluation protocol.
-    """
-    return px_at_640 * max(width, height) / 640.0
-
-
 def _failure(num: int, flag: str) -> TwoViewGeometry:
     return TwoViewGeometry(inliers=np.zeros(num, dtype=bool), flag=flag)
 
@@ -145,8 +135,8 @@ def estimate_fundamental(
 ) -> TwoViewGeometry:
     """F from matched pixels with cv2.findFundamentalMat (default USAC MAGSAC++).
 
-    threshold_px: the epipolar-distance threshold in the pixels of x0, x1 (see
-    ``scaled_threshold`` for one proportional to image size). Needs >= 8 matches and >= 8
+    threshold_px: the epipolar-distance threshold in the pixels of x0, x1 (the pipeline's
+    scales with image size: ``pipeline.geometry.ransac_threshold_px``). Needs >= 8 matches and >= 8
     inliers; otherwise, or on degenerate input, F is None and ``flag`` says why.
     """
     x0, x1 = _as_points(x0), _as_points(x1)
