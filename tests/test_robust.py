@@ -126,6 +126,16 @@ def test_the_threshold_scales_with_the_larger_image():
     assert ransac_threshold_px((640, 480), (1200, 1600), 0.5) == pytest.approx(1.25)
 
 
+def test_the_final_threshold_is_in_pixels_of_the_working_image():
+    """1 px of a 1024 px working image is 3 px of a 3072 px photo; a small image is not upscaled."""
+    from impcli.pipeline.geometry import detection_side, ransac_threshold_px
+
+    big, small = (3072, 2048), (640, 480)
+    assert ransac_threshold_px(big, big, 1.0, reference=detection_side(big, big, 1024)) == pytest.approx(3.0)
+    assert ransac_threshold_px(small, small, 1.0, reference=detection_side(small, small, 1024)) == pytest.approx(1.0)
+    assert detection_side(big, small, None) == 3072
+
+
 # --------------------------------------------------------------------------------------
 # Inputs that must give "no model" without raising
 # --------------------------------------------------------------------------------------

@@ -43,15 +43,23 @@ class PoseEstimate:
         return self.geometry.F is not None
 
 
-def ransac_threshold_px(size0: tuple[int, int], size1: tuple[int, int], px_at_640: float) -> float:
-    """The estimator threshold in original pixels: ``px_at_640 * max(w, h) / 640`` over both images.
+def ransac_threshold_px(size0: tuple[int, int], size1: tuple[int, int], px: float,
+                        reference: float = 640.0) -> float:
+    """The estimator threshold in original pixels: ``px * max(w, h) / reference`` over both images.
 
     Keypoint localisation error is roughly constant at the resolution features are detected
     at, so in the coordinates handed to the estimator it grows with the image size. The
-    reference, 1 px at 640 px, is SuperGlue's evaluation protocol. (The one threshold scaler:
+    reference, 1 px at 640 px, is SuperGlue's evaluation protocol; the final estimate passes
+    the long side features were detected at (``detection_side``). (The one threshold scaler:
     the estimators in ``robust`` take pixels as given.)
     """
-    return px_at_640 * max(max(size0), max(size1)) / 640.0
+    return px * max(max(size0), max(size1)) / reference
+
+
+def detection_side(size0: tuple[int, int], size1: tuple[int, int], resize: int | None) -> float:
+    """The long side, in pixels, of the larger image as features saw it (images are never upscaled)."""
+    side = max(max(size0), max(size1))
+    return float(side if resize is None else min(side, resize))
 
 
 def _pose_from_prior(geometry: TwoViewGeometry, x0, x1, size0, size1) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -161,13 +169,15 @@ def final_geometry(x0: np.ndarray, x1: np.ndarray, size0: tuple[int, int], size1
                    K0: np.ndarray | None, K1: np.ndarray | None, options: MatcherOptions) -> FinalGeometry:
     """The reported geometry from a method's final matches: the same for IMP, EIMP and baselines.
 
-    A robust estimate (``estimate_pose``; E falls back to a direct F), the refit when
+    A robust estimate (``estimate_pose``; E falls back to a direct F) at
+    `options.final_threshold` pixels of the working image, the refit when
     `options.refine_pose`, then the degeneracy check. `options.final_estimator` "opencv" takes
     the plain OpenCV RANSAC instead for the calibrated estimate (no refit), everything after
     unchanged. Flags: "degenerate:<case>" (with its reason), "no_geometry[:<why>]", or
     "essential_<why>" when F is the direct estimate.
     """
-    threshold = ransac_threshold_px(size0, size1, options.ransac_threshold)
+    threshold = ransac_threshold_px(size0, size1, options.final_threshold,
+                                    reference=detection_side(size0, size1, options.resize))
     if options.final_estimator == "opencv" and K0 is not None:
         threshold = PLAIN_THRESHOLD_PX
         estimate = estimate_pose(x0, x1, size0, size1, K0, K1, threshold, PLAIN_CONFIDENCE,

@@ -160,9 +160,15 @@ class MatcherOptions:
     # strecha_wide and rgbd by 0.6 and 1.3 (README, Accuracy).
     refine_pose: bool = option(True, "With intrinsics: refit the final R, t on all inliers (robust Sampson "
                                      "least squares).", off_help="Report the robust estimator's R, t as it is.")
+    # Keypoints are localised to about a pixel of the image they were detected in; 1 px at
+    # 640 px (ransac_threshold) is 1.6 px of a 1024 px working image, and on strecha_wide's
+    # 3072 px photos it left the final pose below a plain 0.5 px RANSAC (issue 39).
+    final_threshold: float = option(
+        1.0, "Final robust estimate's threshold in pixels of the image features were detected in "
+             "(after --resize).", minimum=0.0, min_open=True)
     # issue 39: the reported pose against a plain OpenCV RANSAC on the same matches.
     final_estimator: str = option(
-        "impcli", "With intrinsics, the final pose: impcli (GC-RANSAC at --ransac-threshold, refit when "
+        "impcli", "With intrinsics, the final pose: impcli (GC-RANSAC at final_threshold, refit when "
                   "refine_pose) or opencv (plain RANSAC, 0.5 px over the mean focal length, confidence "
                   "0.99999, recoverPose, no refit).", choices=FINAL_ESTIMATORS)
 
