@@ -119,11 +119,11 @@ def test_pruned_tokens_keep_their_own_positions(network, reference):
     """Selecting tokens selects their rotary encodings: the same as encoding the kept keypoints alone."""
     k0, d0, z0 = _inputs(reference)[:3]
     keep = torch.tensor([5, 0, 17, 300, 301, 1000])
-    selected = network.encode(k0, None, d0, z0).index_select(1, keep)
+    selected = network.encode(k0, None, d0, z0).select(keep)
     alone = network.encode(k0[:, keep], None, d0[:, keep], z0)
     assert torch.equal(selected.features, alone.features)
     assert torch.equal(selected.encoding, alone.encoding)
-    assert len(selected) == len(keep)
+    assert selected.size == len(keep)
 
 
 def test_block_probabilities_are_those_its_update_used(network, reference):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import torch
 from torch import nn
@@ -42,6 +42,9 @@ class IMPConfig:
     # Sinkhorn, every attention matrix materialised). The same weights give the same matches
     # to float32 rounding either way (tests/test_speed_paths.py).
     fast: bool = True
+    #: The assignment is an optimal transport (Sinkhorn): pose-guided matching may transport
+    #: again inside its band (`MatcherOptions.guided_renormalize`).
+    transport: ClassVar[bool] = True
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -27,7 +27,7 @@ import math
 import re
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping, NamedTuple
 
 import torch
 from torch import nn
@@ -54,6 +54,8 @@ class LightGlueConfig:
     # How the network computes, not what it is (not written to files): True runs fused
     # attention wherever the probabilities are not read; False forms every matrix.
     fast: bool = True
+    #: Not a transport plan: pose-guided matching masks it and runs no Sinkhorn on it.
+    transport: ClassVar[bool] = False
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -120,28 +122,24 @@ def rotary(encoding: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return x * encoding[0] + rotate_half(x) * encoding[1]
 
 
-@dataclass
-class Tokens:
+class Tokens(NamedTuple):
     """One image's tokens (B, N, width) and their rotary encoding (2, B, 1, N, head_dim).
 
-    The loop prunes and casts the state of a network as it does a tensor; these two
-    operations act on the features and their encodings together, so a pruned token keeps
-    its own position.
+    A tuple of tensors with the keypoints on axis -2, the state the test-time loop prunes
+    (`pipeline.iterative.select_keypoints`): a pruned token keeps its own position.
     """
 
     features: torch.Tensor
     encoding: torch.Tensor
 
-    def index_select(self, dim: int, index: torch.Tensor) -> "Tokens":
-        if dim != 1:
-            raise ValueError("tokens are selected along the keypoint dimension (1)")
-        return Tokens(self.features.index_select(1, index), self.encoding.index_select(-2, index))
+    def select(self, index: torch.Tensor) -> "Tokens":
+        """The tokens `index` only (LightGlue's own pruning)."""
+        return Tokens(self.features.index_select(-2, index), self.encoding.index_select(-2, index))
 
-    def float(self) -> "Tokens":
-        return Tokens(self.features.float(), self.encoding)
-
-    def __len__(self) -> int:
-        return self.features.shape[1]
+    @property
+    def size(self) -> int:
+        """How many tokens."""
+        return self.features.shape[-2]
 
 
 # --- attention --------------------------------------------------------------------------------
@@ -327,20 +325,20 @@ class LightGlue(nn.Module):
               workspace: Any = None) -> tuple[Tokens, Tokens, BlockAttention]:
         """Layer `index` on both token sets; `reduce` as in `models.imp.Block.forward`. `workspace`
         is IMP's reusable memory, which LightGlue's smaller matrices do not use."""
-        return self.transformers[index](x0, x1, reduce, self.config.fast if fast is None else fast)
+        return self.transformers[index](Tokens(*x0), Tokens(*x1), reduce, self.config.fast if fast is None else fast)
 
     def assign(self, index: int, x0: Tokens, x1: Tokens, *_: Any, **__: Any) -> torch.Tensor:
         """Log assignment (B, m+1, n+1) after layer `index` (IMP's Sinkhorn arguments are ignored:
         the dual softmax has no iterations)."""
-        return self.log_assignment[index](x0.features, x1.features)
+        return self.log_assignment[index](x0[0], x1[0])
 
     def confidence(self, index: int, x: Tokens) -> torch.Tensor:
         """Token confidence (B, N) after layer `index` (not after the last)."""
-        return self.token_confidence[index](x.features)
+        return self.token_confidence[index](x[0])
 
     def matchability(self, index: int, x: Tokens) -> torch.Tensor:
         """sigma(z) (B, N) of layer `index`'s assignment head."""
-        return self.log_assignment[index].probability(x.features)
+        return self.log_assignment[index].probability(x[0])
 
     def forward(self, data: dict[str, torch.Tensor], num_blocks: int | None = None) -> list[torch.Tensor]:
         """Every layer's log assignment, all keypoints kept (the reference run of the tests)."""
@@ -376,7 +374,7 @@ class LightGlue(nn.Module):
         limits = torch.tensor([confidence_threshold(i, c.num_blocks) for i in range(c.num_blocks)])
         layer = 0
         for layer in range(c.num_blocks):
-            if len(x0) == 0 or len(x1) == 0:
+            if x0.size == 0 or x1.size == 0:
                 break
             x0, x1, _ = self.block(layer, x0, x1, None)
             if layer == c.num_blocks - 1:
@@ -388,13 +386,13 @@ class LightGlue(nn.Module):
                 if 1.0 - unconfident.float() / (m + n) > depth:
                     break
             if width > 0:
-                if len(x0) > min_prune:
+                if x0.size > min_prune:
                     keep = self._kept(layer, x0, token0, width, limits[layer])
-                    x0, ind0 = x0.index_select(1, keep), ind0[keep]
-                if len(x1) > min_prune:
+                    x0, ind0 = x0.select(keep), ind0[keep]
+                if x1.size > min_prune:
                     keep = self._kept(layer, x1, token1, width, limits[layer])
-                    x1, ind1 = x1.index_select(1, keep), ind1[keep]
-        if len(x0) == 0 or len(x1) == 0:
+                    x1, ind1 = x1.select(keep), ind1[keep]
+        if x0.size == 0 or x1.size == 0:
             return kpts0.new_zeros((0, 2), dtype=torch.long), kpts0.new_zeros(0), layer + 1
         matches0, scores0 = mutual_matches(self.assign(layer, x0, x1), threshold)
         valid = torch.nonzero(matches0[0] >= 0).squeeze(1)

@@ -51,8 +51,9 @@ ImageState = Union[torch.Tensor, tuple[torch.Tensor, ...]]
 
 
 class LoopNetwork(Protocol):
-    """What the loop needs of a network (`models.imp.IMP` is one): three methods and a config
-    with `num_blocks` and `match_threshold`. Pure: no state between calls."""
+    """What the loop needs of a network (`models.imp.IMP` and `models.lightglue.LightGlue` are
+    two): three methods and a config with `num_blocks`, `match_threshold` and `transport`
+    (whether the assignment is a Sinkhorn transport plan). Pure: no state between calls."""
 
     config: Any
 
@@ -320,9 +321,13 @@ class _Loop:
         cur0 = torch.from_numpy(f0.keypoints).to(self.device)[state.keep0]
         cur1 = torch.from_numpy(f1.keypoints).to(self.device)[state.keep1]
         gate = self.opts.guided_threshold * max(*f0.image_size, *f1.image_size)
+        # Transport again inside the band only where the assignment is a transport plan: LightGlue's
+        # entries are each pair's own probability (dual softmax x matchability), which the mask
+        # leaves as they are (docs/ARCHITECTURE.md, "LightGlue under IMP's procedure").
+        renormalize = self.opts.guided_renormalize if self.network.config.transport else 0
         # A guide always has an F (_guides_better takes only estimates that succeeded).
         state.pairs, state.scores = _pairs(*pose_guided_matches(
-            state.log_p, cur0, cur1, state.guide.geometry.F, gate, self.theta_m, self.opts.guided_renormalize,
+            state.log_p, cur0, cur1, state.guide.geometry.F, gate, self.theta_m, renormalize,
             self.fast, self.workspace, self.accumulate))
         return PoseGuidedEntry(state.guide_block, int(len(state.pairs)), time.perf_counter() - start)
 
