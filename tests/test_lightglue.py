@@ -80,16 +80,18 @@ def reproduces(log_p: torch.Tensor, ref: dict[str, np.ndarray]) -> list[str]:
 def test_all_layers_reproduce_the_reference(network, reference):
     log_p = _final_log_assignment(network, reference)
     assert reproduces(log_p, reference) == []
-    pairs, scores, layers = network.match_adaptive(*_inputs(reference), depth_confidence=-1, width_confidence=-1)
-    assert layers == 9
+    pairs, scores, layers, kept0, kept1 = network.match_adaptive(*_inputs(reference), depth_confidence=-1,
+                                                                 width_confidence=-1)
+    assert layers == 9 and (kept0, kept1) == (len(reference["keypoints0"]), len(reference["keypoints1"]))
     assert _pairs(pairs) == _pairs(reference["matches"])
     assert len(pairs) > 500 and bool((scores > 0.1).all())
 
 
 def test_the_adaptive_procedure_reproduces_the_reference(network, reference):
     """LightGlue's own early exit and pruning: the same layers, the same matches."""
-    pairs, _, layers = network.match_adaptive(*_inputs(reference))
+    pairs, _, layers, kept0, kept1 = network.match_adaptive(*_inputs(reference))
     assert layers == int(reference["adaptive_layers"]) < 9
+    assert kept0 < len(reference["keypoints0"]) and kept1 < len(reference["keypoints1"])  # it pruned
     assert _pairs(pairs) == _pairs(reference["adaptive_matches"])
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from ..features import EXTRACTORS
 from .common import stdout_console, user_errors
 
 
@@ -13,7 +14,12 @@ from .common import stdout_console, user_errors
               help="Comma-separated keypoint counts per image.")
 @click.option("--modes", default="imp-all,imp,eimp", show_default=True,
               help="imp-all (every block), imp (early stop), eimp (early stop + adaptive pooling), "
-                   "eimp-matchability (eimp, pooling candidates by matchability).")
+                   "eimp-matchability (eimp, pooling candidates by matchability); with --features aliked also "
+                   "lg-imp, lg-eimp (those procedures on LightGlue's network), lightglue (LightGlue's own procedure: "
+                   "confidence exit and pruning) and lightglue-all (its 9 layers, no pruning), each followed by the "
+                   "same final robust estimate.")
+@click.option("--features", type=click.Choice(EXTRACTORS), default="rootsift",
+              show_default=True, help="The features every mode matches (the keypoints are extracted once).")
 @click.option("--runs", type=int, default=3, show_default=True, help="Timed runs after one warm-up (median).")
 @click.option("--threads", type=int, default=None,
               help="Threads for torch and OpenCV (default: all cores; on a machine busy with other jobs 1 is "
@@ -40,8 +46,8 @@ from .common import stdout_console, user_errors
               help="Where the matcher runs (auto: CUDA when available); the table names the GPU.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write the numbers here.")
 @user_errors
-def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors, extract_resize, extract_keypoints,
-          kernels, precision, device, json_out):
+def bench(images, keypoints, modes, features, runs, threads, weights, upscale, extractors, extract_resize,
+          extract_keypoints, kernels, precision, device, json_out):
     """Time the matcher alone on one image pair, then each feature type's extraction.
 
     \b
@@ -52,6 +58,7 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
       imp bench --keypoints 2048 --modes imp,eimp --kernels fast,reference --threads 1
       imp bench --keypoints 2048 --kernels fast,reference --precision fp32,bf16 --threads 2
       imp bench --device cuda --keypoints 2048,4096,8192,16384 --upscale 3
+      imp bench --features aliked --keypoints 2048 --modes lightglue,lightglue-all,lg-imp,lg-eimp,imp,eimp
     """
     from rich.console import Console
     from rich.table import Table
@@ -83,7 +90,8 @@ def bench(images, keypoints, modes, runs, threads, weights, upscale, extractors,
                            threads=threads, weights=weights, upscale=upscale, progress=console.print,
                            extractors=extractor_names, extract_resize=extract_resize or None,
                            extract_keypoints=extract_keypoints, kernels=paths,
-                           precision=precisions if len(precisions) > 1 else precisions[0], device=device)
+                           precision=precisions if len(precisions) > 1 else precisions[0], device=device,
+                           features=features)
 
     both = len(set(paths)) > 1
     several = len({row.precision for row in report.rows}) > 1

@@ -19,11 +19,13 @@ from .common import matcher_options
     "--methods",
     default="imp,eimp,mnn,nnrt",
     show_default=True,
-    help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test); options after "
-    "colons, e.g. imp:early_stop=false or nnrt:ratio=0.9.",
+    help="Comma-separated: imp, eimp, mnn (mutual NN), nnrt (NN + ratio test), lightglue (LightGlue's own "
+    "procedure: confidence exit and pruning, on our LightGlue network; aliked); options after colons, e.g. "
+    "imp:early_stop=false, nnrt:ratio=0.9, imp:network=lightglue (LightGlue's network under IMP's procedure) or "
+    "lightglue:depth_confidence=-1 (all 9 layers).",
 )
-@matcher_options(only=("features", "max_keypoints", "resize", "device", "weights", "feature_weights", "colour",
-                       "detection_threshold"),
+@matcher_options(only=("features", "network", "max_keypoints", "resize", "device", "threads", "weights",
+                       "feature_weights", "colour", "detection_threshold"),
                  defaults={"device": "cpu"})
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write summaries and per-pair records here.")
@@ -41,9 +43,11 @@ def eval_command(
     set_dirs: tuple[Path, ...],
     methods: str,
     features: str,
+    network: str,
     max_keypoints: int,
     resize: int,
     device: str,
+    threads: int | None,
     weights: str | None,
     feature_weights: str | None,
     colour: bool,
@@ -71,7 +75,8 @@ def eval_command(
         from .eval_sfm import run_sfm
 
         default_methods = ctx.get_parameter_source("methods") == click.core.ParameterSource.DEFAULT
-        matcher = dict(features=features, max_keypoints=max_keypoints, resize=resize or None, device=device,
+        matcher = dict(features=features, network=network, max_keypoints=max_keypoints, resize=resize or None,
+                       device=device, threads=threads,
                        weights=weights, feature_weights=feature_weights, colour=colour,
                        detection_threshold=detection_threshold)
         run_sfm(list(set_dirs), None if default_methods else methods, matcher, sfm_out, sfm_intrinsics, json_path,
@@ -79,6 +84,13 @@ def eval_command(
         return
     options = dict(methods=methods, features=features, max_keypoints=max_keypoints, resize=resize or None,
                    device=device, weights=weights)
+    if network != "imp":  # recorded in the report's matcher options only when not the default
+        options["network"] = network
+    if threads is not None:
+        from ..devices import set_threads
+
+        set_threads(threads)  # for the baselines too, which build no Matcher
+        options["threads"] = threads
     if feature_weights:  # recorded in the report's matcher options only when given
         options["feature_weights"] = feature_weights
     if colour:

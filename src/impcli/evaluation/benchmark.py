@@ -27,13 +27,66 @@ import numpy as np
 
 from ..features.base import Features
 
-#: name -> Matcher options. "imp-all" is the reference: every block, no early stop.
+#: name -> Matcher options. "imp-all" is the reference: every block, no early stop. "lg-*": the same
+#: procedures on LightGlue's network (`--features aliked`).
 MODES: dict[str, dict] = {
     "imp-all": {"mode": "imp", "early_stop": False},
     "imp": {"mode": "imp"},
     "eimp": {"mode": "eimp"},
     "eimp-matchability": {"mode": "eimp", "pool_candidates": "matchability"},
+    "lg-imp": {"network": "lightglue", "mode": "imp"},
+    "lg-eimp": {"network": "lightglue", "mode": "eimp"},
 }
+
+#: name -> LightGlue's own procedure (`LightGlue.match_adaptive` arguments) on our LightGlue network:
+#: its defaults (confidence exit 0.95, pruning 0.99), and all 9 layers on every keypoint.
+LIGHTGLUE_OWN: dict[str, dict] = {
+    "lightglue": {},
+    "lightglue-all": {"depth_confidence": -1, "width_confidence": -1},
+}
+
+
+@dataclass
+class _OwnResult:
+    """What the benchmark reads of a match, for LightGlue's own procedure."""
+
+    timing: dict
+    blocks: list
+    num_matches: int
+
+    @property
+    def blocks_run(self) -> int:
+        return len(self.blocks)
+
+
+class LightGlueOwnMatcher:
+    """LightGlue's own procedure timed as a Matcher is: its matches, then the same final robust
+    estimate (F without intrinsics, the Matcher's threshold), on the Matcher's network and device."""
+
+    def __init__(self, matcher, arguments: dict):
+        self.matcher, self.arguments = matcher, arguments
+        self.extractor, self.device, self.precision = matcher.extractor, matcher.device, matcher.precision
+
+    def match_features(self, f0: Features, f1: Features) -> _OwnResult:
+        import torch
+
+        from ..pipeline.geometry import estimate_pose, ransac_threshold_px
+        from ..pipeline.trace import BlockEntry
+
+        start = time.perf_counter()
+        tensors = []
+        for f in (f0, f1):
+            tensors += [torch.from_numpy(np.ascontiguousarray(f.keypoints, np.float32))[None].to(self.device),
+                        torch.from_numpy(np.ascontiguousarray(f.descriptors, np.float32))[None].to(self.device),
+                        torch.tensor([f.image_size], dtype=torch.float32, device=self.device)]
+        found = self.matcher.model.match_adaptive(*tensors, **self.arguments)
+        pairs = found.pairs.cpu().numpy()
+        o = self.matcher.options
+        estimate_pose(f0.keypoints[pairs[:, 0]], f1.keypoints[pairs[:, 1]], f0.image_size, f1.image_size, None, None,
+                      ransac_threshold_px(f0.image_size, f1.image_size, o.ransac_threshold), o.ransac_confidence)
+        blocks = [BlockEntry(t + 1, len(f0), len(f1)) for t in range(found.layers - 1)]
+        blocks.append(BlockEntry(found.layers, found.kept0, found.kept1))
+        return _OwnResult({"match_s": time.perf_counter() - start}, blocks, len(pairs))
 
 
 def _rss_bytes() -> int:
@@ -220,6 +273,7 @@ def run_benchmark(
     kernels: list[str] | None = None,
     precision: str | list[str] | None = None,
     device: str = "cpu",
+    features: str = "rootsift",
 ) -> BenchReport:
     """Time Matcher.match_features per mode, kernels and keypoint count (median of `runs` after a
     warm-up, the runs interleaved across configurations), then each feature type's extraction
@@ -227,7 +281,8 @@ def run_benchmark(
 
     kernels: any of KERNELS (default: the fast path only); precision: MatcherOptions.precision,
     or a list of them, each timed (the reference kernels in float32 only: they are the path
-    being replaced). device: MatcherOptions.device (cpu, cuda or auto).
+    being replaced). device: MatcherOptions.device (cpu, cuda or auto). features: what every mode
+    matches (the lg-* modes and LightGlue's own, `LIGHTGLUE_OWN`, need aliked).
     """
     import cv2
     import torch
@@ -241,9 +296,9 @@ def run_benchmark(
     threads = torch.get_num_threads()
     from ..errors import ImpError
 
-    unknown = [m for m in modes if m not in MODES]
+    unknown = [m for m in modes if m not in MODES and m not in LIGHTGLUE_OWN]
     if unknown:
-        raise ImpError(f"unknown benchmark modes {unknown}; known: {', '.join(MODES)}")
+        raise ImpError(f"unknown benchmark modes {unknown}; known: {', '.join([*MODES, *LIGHTGLUE_OWN])}")
     kernels = list(kernels or ["fast"])
     if not kernels or any(k not in KERNELS for k in kernels):
         raise ImpError(f"unknown kernels {kernels}; known: {', '.join(KERNELS)}")
@@ -256,8 +311,11 @@ def run_benchmark(
     for m in modes:
         for k in kernels:
             for p in precisions:
+                options = MODES.get(m, {"network": "lightglue"})
                 matcher = Matcher(max_keypoints=max(keypoints), resize=None, weights=weights, threads=threads,
-                                  kernels=k, precision=p, device=device, **MODES[m])
+                                  kernels=k, precision=p, device=device, features=features, **options)
+                if m in LIGHTGLUE_OWN:
+                    matcher = LightGlueOwnMatcher(matcher, LIGHTGLUE_OWN[m])
                 key = (m, k, precision_name(matcher.precision))
                 if key not in matchers and not (k == "reference" and key[2] != "fp32" and len(precisions) > 1):
                     matchers[key] = matcher

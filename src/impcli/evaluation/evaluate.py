@@ -24,6 +24,7 @@ from .methods import (
     build_methods,
     check_matcher_options,
     feature_extractor,
+    network_of,
     parse_methods,
 )
 from .pairs import POSE, Pair, read_pairs
@@ -147,6 +148,7 @@ def evaluate(
         "resize": resize,
         "device": device,
         "weights": _weights_label(runners),
+        "networks": {method.spec.name: network_of(method) for method in runners if network_of(method)},
         "methods": [{"name": s.name, "base": s.base, "options": dict(s.options)} for s in specs],
         "matcher_options": dict(matcher_options),
     }

@@ -1,4 +1,5 @@
-"""The methods an evaluation compares: IMP / EIMP through the Matcher, and nearest-neighbour baselines.
+"""The methods an evaluation compares: IMP / EIMP through the Matcher, and baselines: nearest
+neighbours, and LightGlue's own procedure on our LightGlue network ("lightglue").
 
 A method is named by a spec ("imp", "nnrt:ratio=0.9", "imp:early_stop=false") or a (name,
 options) tuple; every method of one run sees the same keypoints and, for the baselines, the
@@ -22,21 +23,23 @@ from ..features import get_extractor
 from ..features.base import Features, wants_colour
 from ..io.images import load_image
 from ..models.imp import IMP
+from ..models.lightglue import LightGlue, load_lightglue
 from ..models.nearest_neighbor import mutual_nn, nn_ratio
 from ..pipeline.geometry import estimate_pose, ransac_threshold_px
-from ..pipeline.matcher import Matcher
+from ..pipeline.matcher import Matcher, find_lightglue_weights
 from ..pipeline.options import MatcherOptions
 
 PathLike = Union[str, os.PathLike]
 
 LEARNED = ("imp", "eimp")
-BASELINES = ("mnn", "nnrt")
+BASELINES = ("mnn", "nnrt", "lightglue")
 DEFAULT_METHODS = ("imp", "eimp", "mnn", "nnrt")
 
 # Options that must be the same for every method, or the keypoints would differ.
 _SHARED_OPTIONS = {"features", "mode", "max_keypoints", "resize", "device"}
 _LEARNED_OPTIONS = {f.name for f in fields(MatcherOptions)} - _SHARED_OPTIONS
-_BASELINE_OPTIONS = {"mnn": set(), "nnrt": {"ratio", "mutual"}}
+_BASELINE_OPTIONS = {"mnn": set(), "nnrt": {"ratio", "mutual"},
+                     "lightglue": {"depth_confidence", "width_confidence", "match_threshold"}}
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,48 @@ class BaselineMethod:
         return Outcome(matches, R, t, 0, time.perf_counter() - start, flags)
 
 
+class LightGlueProcedure(BaselineMethod):
+    """LightGlue's own procedure (`LightGlue.match_adaptive`: its confidence exit, its pruning, its
+    match threshold; its defaults 0.95, 0.99, 0.1 unless the spec's options say otherwise) on our
+    LightGlue network, then the estimator every baseline uses. Beside "imp:network=lightglue" it
+    compares the two procedures on one network, the same features, estimator and scoring."""
+
+    def __init__(self, spec: MethodSpec, options: MatcherOptions, device: str, network: LightGlue,
+                 weights_path: Path):
+        super().__init__(spec, options, device)
+        self.network = network.to(self.device).eval()
+        self.weights_path = weights_path
+        self._layers = 0
+
+    def _nearest_neighbours(self, f0: Features, f1: Features) -> np.ndarray:
+        import torch
+
+        def tensors(f: Features) -> tuple:
+            return (torch.from_numpy(np.ascontiguousarray(f.keypoints, np.float32))[None].to(self.device),
+                    torch.from_numpy(np.ascontiguousarray(f.descriptors, np.float32))[None].to(self.device),
+                    torch.tensor([f.image_size], dtype=torch.float32, device=self.device))
+
+        found = self.network.match_adaptive(*tensors(f0), *tensors(f1), **self.spec.options)
+        self._layers = found.layers
+        return found.pairs.cpu().numpy().astype(np.int64).reshape(-1, 2)
+
+    def match(self, f0: Features, f1: Features, K0: np.ndarray | None, K1: np.ndarray | None) -> Outcome:
+        outcome = super().match(f0, f1, K0, K1)
+        outcome.blocks = self._layers  # LightGlue's layers run, as the learned methods' blocks
+        return outcome
+
+
 Method = Union[LearnedMethod, BaselineMethod]
+
+
+def network_of(method: Method) -> dict[str, Any] | None:
+    """Which network and weights file a method ran (None: nearest neighbours, no network)."""
+    if isinstance(method, LearnedMethod):
+        path = method.matcher.weights_path
+        return {"network": method.matcher.options.network, "weights": str(path) if path else "in-memory model"}
+    if isinstance(method, LightGlueProcedure):
+        return {"network": "lightglue", "weights": str(method.weights_path)}
+    return None
 
 
 def check_matcher_options(options: dict[str, Any]) -> None:
@@ -202,6 +246,12 @@ def build_methods(
             options = {**matcher_options, **spec.options}
             matcher = Matcher(mode=spec.base, weights=weights, model=model, **shared, **options)
             methods.append(LearnedMethod(spec, matcher))
+        elif spec.base == "lightglue":
+            # The weights given are LightGlue's only where the learned methods run LightGlue too.
+            given = weights if matcher_options.get("network") == "lightglue" else None
+            path = find_lightglue_weights(features, given)
+            network = load_lightglue(path, features=features)[0]
+            methods.append(LightGlueProcedure(spec, baseline_options, device, network, path))
         else:
             methods.append(BaselineMethod(spec, baseline_options, device))
     return methods

@@ -39,6 +39,17 @@ from .imp import BlockAttention, Reduce, _keep_all
 from .sinkhorn import mutual_matches  # the same mutual test as LightGlue's filter_matches
 
 
+class AdaptiveMatches(NamedTuple):
+    """What LightGlue's own procedure gives: matches (M, 2) in input indices, their scores,
+    the layers it ran, and the keypoints of each image still in play at the last one."""
+
+    pairs: torch.Tensor
+    scores: torch.Tensor
+    layers: int
+    kept0: int
+    kept1: int
+
+
 @dataclass
 class LightGlueConfig:
     """The network (read off the weights) and the thresholds of LightGlue's own procedure."""
@@ -354,8 +365,8 @@ class LightGlue(nn.Module):
     def match_adaptive(self, kpts0: torch.Tensor, desc0: torch.Tensor, size0: torch.Tensor, kpts1: torch.Tensor,
                        desc1: torch.Tensor, size1: torch.Tensor, depth_confidence: float | None = None,
                        width_confidence: float | None = None, match_threshold: float | None = None
-                       ) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """LightGlue's own procedure on one pair: matches (M, 2) in input indices, their scores, layers run.
+                       ) -> AdaptiveMatches:
+        """LightGlue's own procedure on one pair (`AdaptiveMatches`).
 
         After each layer but the last: stop when more than `depth_confidence` of all tokens
         (of the original m + n) are confident, else drop the tokens whose matchability is at
@@ -393,11 +404,12 @@ class LightGlue(nn.Module):
                     keep = self._kept(layer, x1, token1, width, limits[layer])
                     x1, ind1 = x1.select(keep), ind1[keep]
         if x0.size == 0 or x1.size == 0:
-            return kpts0.new_zeros((0, 2), dtype=torch.long), kpts0.new_zeros(0), layer + 1
+            return AdaptiveMatches(kpts0.new_zeros((0, 2), dtype=torch.long), kpts0.new_zeros(0), layer + 1,
+                                   x0.size, x1.size)
         matches0, scores0 = mutual_matches(self.assign(layer, x0, x1), threshold)
         valid = torch.nonzero(matches0[0] >= 0).squeeze(1)
         pairs = torch.stack([ind0[valid], ind1[matches0[0, valid]]], 1)
-        return pairs, scores0[0, valid], layer + 1
+        return AdaptiveMatches(pairs, scores0[0, valid], layer + 1, x0.size, x1.size)
 
     def _kept(self, layer: int, x: Tokens, token: torch.Tensor | None, width: float,
               limit: torch.Tensor) -> torch.Tensor:

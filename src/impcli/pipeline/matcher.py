@@ -19,6 +19,7 @@ from ..features.base import Features, wants_colour
 from ..geometry.pose import implausible_camera
 from ..io.images import load_image
 from ..models.imp import IMP, load_model
+from ..models.lightglue import LightGlue, load_lightglue
 from ..weights import resolve_weights
 from .geometry import estimate_pose, ransac_threshold_px, without_degeneracy
 from .iterative import run_loop
@@ -28,6 +29,7 @@ from .trace import TraceEntry
 
 ImageInput = Union[str, os.PathLike, np.ndarray]
 MATCHER_WEIGHTS_ENV = "IMPCLI_MATCHER_WEIGHTS"
+LIGHTGLUE_WEIGHTS_ENV = "IMPCLI_LIGHTGLUE_WEIGHTS"
 #: Feature types whose matcher weights ship in weights/ (model cards beside them).
 SHIPPED_MATCHERS = ("rootsift", "aliked")
 
@@ -46,6 +48,27 @@ def find_matcher_weights(features: str, explicit: str | os.PathLike | None = Non
         raise ImpError(f"{exc}{hint}") from None
 
 
+def find_lightglue_weights(features: str, explicit: str | os.PathLike | None = None) -> Path:
+    """lightglue_<features>.pt (ours, `tools/convert_lightglue.py`) or a published LightGlue .pth given
+    explicitly, from an explicit path, $IMPCLI_LIGHTGLUE_WEIGHTS, weights/ or the user cache."""
+    try:
+        return resolve_weights(f"lightglue_{features}.pt", explicit=explicit, env_var=LIGHTGLUE_WEIGHTS_ENV)
+    except ImpError as exc:
+        hint = "" if features == "aliked" else (
+            f" LightGlue weights ship for aliked only; convert LightGlue's published {features} weights with "
+            f"tools/convert_lightglue.py --features {features} --source FILE.")
+        raise ImpError(f"{exc}{hint}") from None
+
+
+def load_network(options: MatcherOptions, device: torch.device) -> tuple[IMP | LightGlue, Path]:
+    """The network `options.network` names, from the weights file `options` leads to."""
+    if options.network == "lightglue":
+        path = find_lightglue_weights(options.features, options.weights)
+        return load_lightglue(path, device, features=options.features)[0], path
+    path = find_matcher_weights(options.features, options.weights)
+    return load_model(path, device), path
+
+
 def _intrinsics(K: Any) -> np.ndarray | None:
     if K is None:
         return None
@@ -61,11 +84,13 @@ class Matcher:
     Holds only what does not change between calls (options, extractor, network weights).
     """
 
-    def __init__(self, options: MatcherOptions | None = None, *, model: IMP | None = None, **changes: Any):
+    def __init__(self, options: MatcherOptions | None = None, *, model: IMP | LightGlue | None = None,
+                 **changes: Any):
         """`Matcher(MatcherOptions(...))`, or keyword arguments naming MatcherOptions fields
-        (`Matcher(mode="eimp", max_keypoints=1024)`), or both (the keywords win).
+        (`Matcher(mode="eimp", max_keypoints=1024)`, `Matcher(network="lightglue", features="aliked")`),
+        or both (the keywords win).
 
-        `model` (a loaded IMP) takes the place of the weights file.
+        `model` (a loaded IMP, or LightGlue with network="lightglue") takes the place of the weights file.
         """
         if options is None:
             options = MatcherOptions()
@@ -82,9 +107,12 @@ class Matcher:
         #: What the network blocks run in (o.precision resolved for this machine).
         self.precision = resolve_precision(o.precision, self.device)
         if model is None:
-            self.weights_path: Path | None = find_matcher_weights(o.features, o.weights)
-            model = load_model(self.weights_path, self.device)
+            model, path = load_network(o, self.device)
+            self.weights_path: Path | None = path
         else:
+            if isinstance(model, LightGlue) != (o.network == "lightglue"):
+                raise ImpError(f"the model given is a {type(model).__name__} network, not the {o.network} network "
+                               "the options name")
             self.weights_path = None
             model = model.to(self.device).eval()
         self.model = model

@@ -19,6 +19,7 @@ from ..errors import ImpError
 from ..features import EXTRACTORS
 
 MODES = ("imp", "eimp")
+NETWORKS = ("imp", "lightglue")
 GUIDES = ("most_inliers", "last")
 CANDIDATES = ("best_match", "matchability")
 DEVICES = ("auto", "cpu", "cuda")
@@ -71,6 +72,11 @@ class MatcherOptions:
     features: str = option("rootsift", "Local features to extract.", choices=EXTRACTORS)
     mode: str = option("imp", "imp: iterative matching and pose; eimp: adds adaptive pooling (faster).",
                        choices=MODES)
+    # LightGlue's published MegaDepth weights (weights/lightglue_aliked.pt) under the same procedure:
+    # its per-layer assignment is read as IMP's per-block one (docs/ARCHITECTURE.md).
+    network: str = option("imp", "The network whose blocks the procedure runs: imp (ours, weights/imp_<features>.pt) "
+                                 "or lightglue (LightGlue's published weights, weights/lightglue_<features>.pt; "
+                                 "aliked only). --mode picks the procedure for either.", choices=NETWORKS)
     max_keypoints: int = option(2048, "Keypoints kept per image (strongest first).", minimum=1)
     resize: int | None = option(1024, "Long image side used for extraction, in pixels; 0 keeps the original size.",
                                 minimum=0)
