@@ -90,6 +90,8 @@ def test_pose_guided_matching_masks_lightglue_without_sinkhorn(pair, network, mo
 
 
 def test_the_network_option_is_checked_and_recorded(pair, network):
+    # The default is recorded as None, as stores made before the option (without the key) read it.
+    assert MatcherOptions().to_dict()["network"] is None and MatcherOptions().network_used == "imp"
     with pytest.raises(ImpError, match="unknown network"):
         MatcherOptions(network="superglue")
     with pytest.raises(ImpError, match="not the lightglue network"):
@@ -100,7 +102,7 @@ def test_the_network_option_is_checked_and_recorded(pair, network):
     assert matcher.weights_path.name == "lightglue_aliked.pt"
     f0, f1, _ = pair
     config = matcher.match_features(f0, f1).config
-    assert config["network"] == "lightglue" and config["model"]["network"] == "lightglue"
+    assert config["network_used"] == "lightglue" and config["model"]["network"] == "lightglue"
     assert config["weights"].endswith("lightglue_aliked.pt")
 
 

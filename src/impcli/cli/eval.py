@@ -43,7 +43,7 @@ def eval_command(
     set_dirs: tuple[Path, ...],
     methods: str,
     features: str,
-    network: str,
+    network: str | None,
     max_keypoints: int,
     resize: int,
     device: str,
@@ -84,7 +84,7 @@ def eval_command(
         return
     options = dict(methods=methods, features=features, max_keypoints=max_keypoints, resize=resize or None,
                    device=device, weights=weights)
-    if network != "imp":  # recorded in the report's matcher options only when not the default
+    if network not in (None, "imp"):  # recorded in the report's matcher options only when not the default
         options["network"] = network
     if threads is not None:
         from ..devices import set_threads

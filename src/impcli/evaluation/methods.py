@@ -215,7 +215,7 @@ def network_of(method: Method) -> dict[str, Any] | None:
     """Which network and weights file a method ran (None: nearest neighbours, no network)."""
     if isinstance(method, LearnedMethod):
         path = method.matcher.weights_path
-        return {"network": method.matcher.options.network, "weights": str(path) if path else "in-memory model"}
+        return {"network": method.matcher.options.network_used, "weights": str(path) if path else "in-memory model"}
     if isinstance(method, LightGlueProcedure):
         return {"network": "lightglue", "weights": str(method.weights_path)}
     return None

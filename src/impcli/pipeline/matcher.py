@@ -62,7 +62,7 @@ def find_lightglue_weights(features: str, explicit: str | os.PathLike | None = N
 
 def load_network(options: MatcherOptions, device: torch.device) -> tuple[IMP | LightGlue, Path]:
     """The network `options.network` names, from the weights file `options` leads to."""
-    if options.network == "lightglue":
+    if options.network_used == "lightglue":
         path = find_lightglue_weights(options.features, options.weights)
         return load_lightglue(path, device, features=options.features)[0], path
     path = find_matcher_weights(options.features, options.weights)
@@ -110,9 +110,9 @@ class Matcher:
             model, path = load_network(o, self.device)
             self.weights_path: Path | None = path
         else:
-            if isinstance(model, LightGlue) != (o.network == "lightglue"):
-                raise ImpError(f"the model given is a {type(model).__name__} network, not the {o.network} network "
-                               "the options name")
+            if isinstance(model, LightGlue) != (o.network_used == "lightglue"):
+                raise ImpError(f"the model given is a {type(model).__name__} network, not the {o.network_used} "
+                               "network the options name")
             self.weights_path = None
             model = model.to(self.device).eval()
         self.model = model
@@ -226,6 +226,7 @@ class Matcher:
             reasons=reasons,
             timing={"match_s": time.perf_counter() - start},
             config={**self.options.to_dict(), "precision_used": precision_name(self.precision),
+                    "network_used": self.options.network_used,
                     "model": self.model.config.to_dict(),
                     "weights": str(self.weights_path) if self.weights_path else None},
         )

@@ -73,10 +73,13 @@ class MatcherOptions:
     mode: str = option("imp", "imp: iterative matching and pose; eimp: adds adaptive pooling (faster).",
                        choices=MODES)
     # LightGlue's published MegaDepth weights (weights/lightglue_aliked.pt) under the same procedure:
-    # its per-layer assignment is read as IMP's per-block one (docs/ARCHITECTURE.md).
-    network: str = option("imp", "The network whose blocks the procedure runs: imp (ours, weights/imp_<features>.pt) "
-                                 "or lightglue (LightGlue's published weights, weights/lightglue_<features>.pt; "
-                                 "aliked only). --mode picks the procedure for either.", choices=NETWORKS)
+    # its per-layer assignment is read as IMP's per-block one (docs/ARCHITECTURE.md). None is imp,
+    # and None rather than "imp" so that stores made before the option existed still resume; a
+    # result's config records what ran as network_used.
+    network: str | None = option(
+        None, "The network whose blocks the procedure runs: imp (default: ours, weights/imp_<features>.pt) or "
+              "lightglue (LightGlue's published weights, weights/lightglue_<features>.pt; aliked only). --mode picks "
+              "the procedure for either.", choices=NETWORKS)
     max_keypoints: int = option(2048, "Keypoints kept per image (strongest first).", minimum=1)
     resize: int | None = option(1024, "Long image side used for extraction, in pixels; 0 keeps the original size.",
                                 minimum=0)
@@ -192,6 +195,11 @@ class MatcherOptions:
     def theta_m(self, model_threshold: float) -> float:
         """The match threshold in force: this option's, or else the model's."""
         return model_threshold if self.match_threshold is None else self.match_threshold
+
+    @property
+    def network_used(self) -> str:
+        """The network in force: this option's, or else imp."""
+        return self.network or "imp"
 
     @property
     def use_pooling(self) -> bool:
