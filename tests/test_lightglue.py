@@ -123,8 +123,10 @@ def test_pruned_tokens_keep_their_own_positions(network, reference):
     keep = torch.tensor([5, 0, 17, 300, 301, 1000])
     selected = network.encode(k0, None, d0, z0).select(keep)
     alone = network.encode(k0[:, keep], None, d0[:, keep], z0)
-    assert torch.equal(selected.features, alone.features)
-    assert torch.equal(selected.encoding, alone.encoding)
+    # Equal up to the rounding of a product over another number of rows (BLAS blocks them by
+    # count and thread); a token paired with another keypoint's encoding is off by O(1).
+    torch.testing.assert_close(selected.features, alone.features, rtol=0, atol=1e-6)
+    torch.testing.assert_close(selected.encoding, alone.encoding, rtol=0, atol=1e-6)
     assert selected.size == len(keep)
 
 
