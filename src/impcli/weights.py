@@ -10,6 +10,7 @@ import os
 from pathlib import Path
 
 from .errors import ImpError
+from .io.text import user_path
 
 
 def weights_dir() -> Path:
@@ -55,14 +56,14 @@ def resolve_weights(
     a typo. Raises ImpError naming every place looked, followed by `hint` when given.
     """
     if explicit is not None and str(explicit) != "":
-        found = _existing_file(Path(explicit).expanduser(), filename)
+        found = _existing_file(user_path(explicit), filename)
         if found is None:
             raise ImpError(f"weights file not found: {explicit} (given explicitly)")
         return found.resolve()
 
     env_value = os.environ.get(env_var, "") if env_var else ""
     if env_value:
-        found = _existing_file(Path(env_value).expanduser(), filename)
+        found = _existing_file(user_path(env_value), filename)
         if found is None:
             raise ImpError(f"weights file not found: {env_value} (from ${env_var})")
         return found.resolve()

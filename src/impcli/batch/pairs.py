@@ -62,6 +62,8 @@ def image_path(images: Path, name: str) -> Path:
     that points elsewhere is refused too. A missing file is not an error here: it is reported
     as "not found" when it is read.
     """
+    if "\0" in name:
+        raise ImpError(f"not a file name: {name!r} holds a NUL character")
     if PurePosixPath(name).is_absolute() or PureWindowsPath(name).is_absolute():
         raise ImpError(f"{OUTSIDE}: {name} is an absolute name; names are relative to the image folder")
     path = images / name

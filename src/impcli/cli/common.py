@@ -246,14 +246,15 @@ def parse_intrinsics(value: str, option: str) -> "np.ndarray":
     """
     from ..errors import ImpError
     from ..geometry.pose import intrinsics_from_string
+    from ..io.text import read_text, user_path
 
-    path = Path(value).expanduser()
+    path = user_path(value)
     text = value
     if path.is_file():
         try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ImpError(f"{option}: cannot read {value}: {exc}") from None
+            text = read_text(path, "intrinsics file")
+        except ImpError as exc:
+            raise ImpError(f"{option}: {exc}") from None
         # numpy's text format allows '#' comments; keep only the numbers.
         text = " ".join(line.split("#", 1)[0] for line in text.splitlines())
     if not path.is_file() and not _NUMBERS.fullmatch(value):

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from ..io.text import user_path
 from .common import (
     build_matcher,
     check_output_path,
@@ -61,7 +62,7 @@ def _intrinsics(k0: str | None, k1: str | None, focal: float | None) -> tuple[An
 
 def _same_file(a: str, b: str) -> bool:
     """Do two paths name one file (the same resolved path, or a hard / symbolic link to it)?"""
-    if Path(a).expanduser().resolve() == Path(b).expanduser().resolve():
+    if user_path(a).resolve() == user_path(b).resolve():
         return True
     try:
         return os.path.samefile(a, b)

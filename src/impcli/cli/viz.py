@@ -72,17 +72,20 @@ def ground_truth_pose(source: str, names: tuple[str | None, str | None]) -> "np.
     import numpy as np
 
     from ..errors import ImpError
-    from ..io.pairs import read_pairs
+    from ..io.pairs import read_pairs, rigid_transform
+    from ..io.text import read_text
 
     path = Path(source)
-    if not path.is_file():
-        raise ImpError(f"--gt: file not found: {source}")
-    numbers = path.read_text().replace(",", " ").split()
+    try:
+        numbers = read_text(path, "file").replace(",", " ").split()
+    except ImpError as exc:
+        raise ImpError(f"--gt: {exc}") from None
     if len(numbers) == 16:
         try:
-            return np.array([float(v) for v in numbers]).reshape(4, 4)
+            values = np.array([float(v) for v in numbers])
         except ValueError:
             raise ImpError(f"--gt: {source} holds 16 values but not all are numbers") from None
+        return rigid_transform(values, f"--gt: {source}")
     wanted = tuple(os.path.basename(n or "") for n in names)
     for entry in read_pairs(path):
         if entry.T_0to1 is not None and (os.path.basename(entry.name0), os.path.basename(entry.name1)) == wanted:
@@ -143,21 +146,21 @@ def render(result: "MatchResult", out: str | os.PathLike[str], **options: Any) -
 def read_result(path: Path) -> "MatchResult":
     """A MatchResult from a JSON file written by `imp match` or `imp batch --json-dir`."""
     from ..errors import ImpError
+    from ..io.text import read_text
     from ..pipeline.result import MatchResult, check_result
 
-    if not path.is_file():
-        raise ImpError(f"result file not found: {path}" if not path.is_dir() else f"not a file: {path}")
+    text = read_text(path, "result file")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ImpError(f"{path} is not JSON ({exc})") from None
+        data = json.loads(text)
+    except ValueError as exc:
+        raise ImpError(f"{path} is not JSON ({exc})".splitlines()[0]) from None
     if not isinstance(data, dict):
         raise ImpError(f"{path} is not an impcli result JSON (it holds a {type(data).__name__}, not an object)")
     try:
         result = _from_dict(MatchResult, data)
     except KeyError as exc:
         raise ImpError(f"{path} is not an impcli result JSON (missing key {exc})") from None
-    except (ValueError, TypeError, IndexError, AttributeError) as exc:
+    except (ValueError, TypeError, IndexError, AttributeError, OverflowError) as exc:
         raise ImpError(f"{path} is not an impcli result JSON ({exc})".splitlines()[0]) from None
     try:
         check_result(result)

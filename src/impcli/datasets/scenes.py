@@ -37,7 +37,9 @@ import cv2
 import numpy as np
 
 from ..errors import ImpError
-from ..io.pairs import read_pairs
+from ..geometry.pose import intrinsics_from_array
+from ..io.pairs import read_pairs, rigid_transform
+from ..io.text import read_text
 from .cache import CACHE_VERSION, check_spec, record_from_views, shard_name, write_shard
 from .safe_npz import load_npz
 
@@ -75,7 +77,7 @@ def _require(path: Path) -> Path:
 
 def _rows(path: Path) -> list[tuple[int, list[str]]]:
     """(line number, fields) of each line that is not blank or a comment."""
-    lines = _require(path).read_text().splitlines()
+    lines = read_text(_require(path), path.name).splitlines()
     return [(i, line.split()) for i, line in enumerate(lines, 1) if line.strip() and not line.lstrip().startswith("#")]
 
 
@@ -99,8 +101,14 @@ def read_cameras(path: PathLike) -> dict[str, tuple[np.ndarray, np.ndarray, np.n
             fx, fy, cx, cy, *rt = map(float, row[1:])
         except ValueError:
             raise ImpError(f"{path} line {i}: not a number") from None
-        cameras[row[0]] = (np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
-                           np.array(rt[:9]).reshape(3, 3), np.array(rt[9:]))
+        where = f"{path} line {i}"
+        try:
+            K = intrinsics_from_array(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]))
+        except ImpError as exc:
+            raise ImpError(f"{where}: {exc}") from None
+        pose = rigid_transform(np.concatenate([np.c_[np.reshape(rt[:9], (3, 3)), rt[9:]].ravel(), [0, 0, 0, 1]]),
+                               where, "the pose (R, t)")
+        cameras[row[0]] = (K, pose[:3, :3], pose[:3, 3])
     return cameras
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
+from .text import read_text
 
 #: Columns of a pairs_with_gt line and of a homography line.
 GT_COLUMNS = 2 + 2 + 9 + 9 + 16
@@ -90,13 +91,16 @@ def _intrinsics(values: np.ndarray, label: str, where: str) -> np.ndarray:
         raise ImpError(f"{where}: {label}: {exc}") from None
 
 
-def _rigid_transform(values: np.ndarray, where: str) -> np.ndarray:
-    T = values.reshape(4, 4)
+def rigid_transform(values: np.ndarray, where: str, label: str = "T_0to1") -> np.ndarray:
+    """16 numbers (row-major) as a 4x4 rigid transform; ImpError starting with `where` otherwise."""
+    T = np.asarray(values, np.float64).reshape(4, 4)
+    if not np.all(np.isfinite(T)):
+        raise ImpError(f"{where}: NaN or infinity in {label}")
     R = T[:3, :3]
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=_RIGID_TOL):
-        raise ImpError(f"{where}: the last row of T_0to1 must be 0 0 0 1")
+        raise ImpError(f"{where}: the last row of {label} must be 0 0 0 1")
     if not np.allclose(R.T @ R, np.eye(3), atol=_RIGID_TOL) or np.linalg.det(R) < 0:
-        raise ImpError(f"{where}: the rotation part of T_0to1 is not a rotation matrix")
+        raise ImpError(f"{where}: the rotation part of {label} is not a rotation matrix")
     return T
 
 
@@ -115,6 +119,9 @@ def parse_pair_line(text: str, where: str, line: int = 0) -> PairEntry | None:
     if not fields:
         return None
     name0, name1, rest = fields[0], fields[1] if len(fields) > 1 else "", fields[2:]
+    if "\0" in name0 + name1:
+        # No file system allows it, and the OS calls that would look the file up refuse it.
+        raise ImpError(f"{where}: an image name holds a NUL character")
     if len(fields) == 2:
         return PairEntry(name0, name1, line)
     if len(fields) == HOMOGRAPHY_COLUMNS:
@@ -126,7 +133,7 @@ def parse_pair_line(text: str, where: str, line: int = 0) -> PairEntry | None:
             name0, name1, line,
             K0=_intrinsics(numbers[2:11], "K0", where),
             K1=_intrinsics(numbers[11:20], "K1", where),
-            T_0to1=_rigid_transform(numbers[20:36], where),
+            T_0to1=rigid_transform(numbers[20:36], where),
             rotations=rotations,
         )
     raise ImpError(
@@ -138,14 +145,7 @@ def parse_pair_line(text: str, where: str, line: int = 0) -> PairEntry | None:
 def read_pairs(path: str | os.PathLike[str], unique: bool = True) -> list[PairEntry]:
     """All pairs of a file, in order; with `unique`, each (name0, name1) once (the first wins)."""
     path = Path(path)
-    if not path.is_file():
-        raise ImpError(f"pairs file not found: {path}" if not path.is_dir() else f"pairs file is a directory: {path}")
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError as exc:
-        raise ImpError(f"{path}: not a text file ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise ImpError(f"cannot read pairs file {path}: {exc.strerror or exc}") from None
+    lines = read_text(path, "pairs file").splitlines()
     entries: list[PairEntry] = []
     seen: set[tuple[str, str]] = set()
     for number, text in enumerate(lines, start=1):

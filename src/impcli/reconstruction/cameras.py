@@ -26,6 +26,7 @@ from PIL import Image
 from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
 from ..io.colmap import ColmapImage, colmap_camera
+from ..io.text import read_text
 from .mapping import import_pycolmap
 
 #: Camera modes: `auto` shares one camera when every image has the same size and focal prior.
@@ -93,10 +94,8 @@ def read_intrinsics_file(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """A cameras file: `name fx fy cx cy` per line, anything after ignored (so the
     ground-truth cameras.txt of a scene reads too); '#' lines and blank lines skipped."""
     path = Path(path)
-    if not path.is_file():
-        raise ImpError(f"cameras file not found: {path}")
     out: dict[str, np.ndarray] = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(read_text(path, "cameras file").splitlines(), 1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
@@ -106,7 +105,10 @@ def read_intrinsics_file(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
             fx, fy, cx, cy = (float(v) for v in fields[1:5])
         except ValueError:
             raise ImpError(f"{path} line {number}: not a number") from None
-        out[fields[0]] = intrinsics_from_array(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]))
+        try:
+            out[fields[0]] = intrinsics_from_array(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]))
+        except ImpError as exc:
+            raise ImpError(f"{path} line {number}: {exc}") from None
     return out
 
 
