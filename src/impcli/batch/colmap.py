@@ -11,7 +11,7 @@ from typing import Any, Iterator
 
 from ..io.colmap import ColmapImage, ColmapPair, import_pycolmap, write_colmap_database
 from .pairs import PairsLike, as_entries, image_names
-from .stores import FeatureStore, MatchStore
+from .stores import FeatureStore, MatchStore, check_match_indices
 
 
 def export_colmap(database: str | os.PathLike[str], pairs: PairsLike, features: str | os.PathLike[str],
@@ -30,14 +30,20 @@ def export_colmap(database: str | os.PathLike[str], pairs: PairsLike, features: 
             if K is not None:
                 intrinsics.setdefault(name, K)
 
+    counts: dict[str, int] = {}
+
     def images() -> Iterator[ColmapImage]:
         for name in image_names(done):
             f = feature_store.read(name)
+            counts[name] = len(f)
             yield ColmapImage(name, f.image_size, f.keypoints, intrinsics.get(name))
 
     def matched_pairs() -> Iterator[ColmapPair]:
         for entry in done:
             m = match_store.read(entry.name0, entry.name1)
+            # COLMAP trusts the indices; out of range, they would be a database of wrong matches.
+            check_match_indices(m["matches"], (counts[entry.name0], counts[entry.name1]),
+                                f"{matches}: {entry.name0} {entry.name1}")
             yield ColmapPair(entry.name0, entry.name1, m["matches"], m["inliers"], m["F"], m["E"], m["R"], m["t"])
 
     return write_colmap_database(database, images(), matched_pairs())

@@ -27,7 +27,7 @@ from ..io.pairs import PairEntry
 from ..io.results import write_json_atomic
 from .lock import output_lock
 from .pairs import PairsLike, as_entries, image_names, image_path, pair_filename
-from .stores import FeatureStore, MatchStore
+from .stores import FeatureStore, MatchStore, check_match_indices
 
 if TYPE_CHECKING:
     from ..pipeline.matcher import Matcher
@@ -265,6 +265,7 @@ def stored_result(features: FeatureStore, matches: MatchStore, entry: PairEntry,
 
     f0, f1 = features.read(entry.name0), features.read(entry.name1)
     m = matches.read(entry.name0, entry.name1)
+    check_match_indices(m["matches"], (len(f0), len(f1)), f"{matches.path}: {entry.name0} {entry.name1}")
     return MatchResult(
         keypoints0=f0.keypoints, keypoints1=f1.keypoints, matches=m["matches"], scores=m["scores"],
         inliers=m["inliers"], image_size0=f0.image_size, image_size1=f1.image_size,

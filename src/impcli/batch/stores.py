@@ -136,8 +136,64 @@ def _open_h5(path: Path, mode: str) -> Iterator[h5py.File]:
             ) from None
     try:
         yield f
+    except OSError as exc:
+        if mode != "r":
+            raise  # a full disk, say: the CLI reports it as it is
+        # HDF5 found a damaged object while reading: the file, not the program, is at fault.
+        raise damaged(path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
     finally:
         f.close()
+
+
+def damaged(path: Path, what: str) -> ImpError:
+    """The error for a store whose contents are not what impcli writes."""
+    return ImpError(f"{path} is damaged ({what}); move it away to compute it afresh")
+
+
+def _group(f: h5py.File, key: str) -> h5py.Group | None:
+    """The group at `key`; None when there is none, it is hloc's soft link, or not a group."""
+    if key not in f or _is_link(f, key):
+        return None
+    item = f.get(key)
+    return item if isinstance(item, h5py.Group) else None
+
+
+def _complete_group(f: h5py.File, key: str) -> h5py.Group | None:
+    """The group at `key` when its write finished (COMPLETE is true), else None."""
+    g = _group(f, key)
+    return g if g is not None and _is_true(g.attrs.get(COMPLETE)) else None
+
+
+def _is_true(value: Any) -> bool:
+    # Exactly the flag we write: an edited file may hold an array there, whose truth is an error.
+    return isinstance(value, (bool, np.bool_)) and bool(value)
+
+
+def _array(path: Path, g: h5py.Group, name: str, rows: int | None = None, width: int | None = None,
+           kinds: str = "fiu") -> np.ndarray:
+    """Dataset `name` of group `g`, checked: numbers of a kind in `kinds`, finite, `rows` rows
+    (when given) of `width` values (when given; None: one value per row)."""
+    item = g.get(name)
+    where = f"{g.name}/{name}"
+    if not isinstance(item, h5py.Dataset):
+        raise damaged(path, f"no dataset {where}")
+    if item.dtype.kind not in kinds:
+        raise damaged(path, f"{where} holds {item.dtype}, not numbers")
+    value = item[()]
+    shape_ok = value.ndim == (1 if width is None else 2) and (width is None or width < 0 or value.shape[1] == width)
+    if not shape_ok or (rows is not None and value.shape[0] != rows):
+        raise damaged(path, f"{where} has shape {value.shape}")
+    if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+        raise damaged(path, f"{where} holds NaN or infinite values")
+    return value
+
+
+def check_match_indices(matches: np.ndarray, counts: tuple[int, int], where: str) -> None:
+    """ImpError unless every match indexes a keypoint of its two images (`counts`)."""
+    for column, count in enumerate(counts):
+        if len(matches) and (matches[:, column].min() < 0 or matches[:, column].max() >= count):
+            raise ImpError(f"{where}: match indices of image {column} out of range of its {count} keypoints; "
+                           "features.h5 and matches.h5 are damaged or from different runs")
 
 
 StoreT = TypeVar("StoreT", bound="_H5Store")
@@ -204,7 +260,7 @@ class _H5Store:
     def _is_complete(self, key: str) -> bool:
         with self._open("r") as f:
             # A soft link is hloc's name for another group: never this key's own result.
-            return key in f and not _is_link(f, key) and bool(f[key].attrs.get(COMPLETE, False))
+            return _complete_group(f, key) is not None
 
     def _replace_group(self, f: h5py.File, key: str) -> h5py.Group:
         """A fresh, empty group at `key` (an interrupted earlier write is dropped)."""
@@ -222,7 +278,7 @@ class _H5Store:
         if type(source) is not type(self) or source.settings != self.settings:
             raise ImpError(f"{source.path} was made with other settings than {self.path}; it cannot be merged")
         with _open_h5(source.path, "r") as src:
-            if key not in src or _is_link(src, key) or not src[key].attrs.get(COMPLETE, False):
+            if _complete_group(src, key) is None:
                 raise ImpError(f"{source.path} has no complete {key}")
             with self._writing() as f:
                 if key in f:
@@ -268,17 +324,21 @@ class FeatureStore(_H5Store):
             _link_for_hloc(f, name, escape_name(name))
 
     def read(self, name: str) -> Features:
-        key = escape_name(name)
+        """The features of image `name`, checked: shapes that fit, finite numbers."""
         with self._open("r") as f:
-            if key not in f or not f[key].attrs.get(COMPLETE, False):
+            g = _complete_group(f, escape_name(name))
+            if g is None:
                 raise ImpError(f"no features for {name} in {self.path}")
-            g = f[key]
-            width, height = (int(v) for v in g.attrs["image_size"])
+            keypoints = _array(self.path, g, "keypoints", width=2)
+            count = len(keypoints)
+            descriptors = _array(self.path, g, "descriptors", width=count if count else -1)
+            if not count and descriptors.size:
+                raise damaged(self.path, f"{g.name}/descriptors has shape {descriptors.shape} for 0 keypoints")
             return Features(
-                keypoints=g["keypoints"][()],
-                scores=g["scores"][()],
-                descriptors=g["descriptors"][()].T,
-                image_size=(width, height),
+                keypoints=keypoints.astype(np.float32),
+                scores=_array(self.path, g, "scores", rows=count).astype(np.float32),
+                descriptors=descriptors.T.astype(np.float32),
+                image_size=_image_size(self.path, g),
             )
 
     def copy_from(self, source: "FeatureStore", name: str) -> None:
@@ -286,10 +346,10 @@ class FeatureStore(_H5Store):
         self._copy_group(source, escape_name(name), name)
 
     def names(self) -> list[str]:
-        """Names of the images whose features are complete."""
+        """Names of the images whose features are complete (skipping hloc's soft links)."""
         with self._open("r") as f:
-            # dict.fromkeys: hloc's soft links reach some groups twice.
-            return list(dict.fromkeys(str(g.attrs["name"]) for g in f.values() if g.attrs.get(COMPLETE, False)))
+            groups = [g for g in (_complete_group(f, key) for key in f.keys()) if g is not None]
+            return [_text_attr(self.path, g, "name") for g in groups]
 
 
 _GEOMETRY = ("F", "E", "R", "t", "K0", "K1")
@@ -332,20 +392,22 @@ class MatchStore(_H5Store):
 
     def read(self, name0: str, name1: str) -> dict[str, Any]:
         """The stored arrays and attributes of a pair; absent geometry is None."""
-        key = pair_key(name0, name1)
         with self._open("r") as f:
-            if key not in f or _is_link(f, key) or not f[key].attrs.get(COMPLETE, False):
+            g = _complete_group(f, pair_key(name0, name1))
+            if g is None:
                 raise ImpError(f"no matches for {name0} {name1} in {self.path}")
-            g = f[key]
+            matches = _array(self.path, g, "matches", width=2, kinds="iu").astype(np.int64)
+            if len(matches) and matches.min() < 0:
+                raise damaged(self.path, f"{g.name}/matches holds negative indices")
             out: dict[str, Any] = {
-                "matches": g["matches"][()].astype(np.int64).reshape(-1, 2),
-                "scores": g["scores"][()],
-                "inliers": g["inliers"][()].astype(bool),
+                "matches": matches,
+                "scores": _array(self.path, g, "scores", rows=len(matches)),
+                "inliers": _array(self.path, g, "inliers", rows=len(matches), kinds="biu").astype(bool),
             }
             for k in _GEOMETRY:
-                out[k] = g[k][()] if k in g else None
+                out[k] = _geometry(self.path, g, k)
             for k in _JSON_ATTRS:
-                out[k] = json.loads(g.attrs[k])
+                out[k] = _json_attr(self.path, g, k)
             return out
 
     def copy_from(self, source: "MatchStore", name0: str, name1: str) -> None:
@@ -356,11 +418,49 @@ class MatchStore(_H5Store):
         """The complete pairs, as (name0, name1)."""
         found: list[tuple[str, str]] = []
         with self._open("r") as f:
-            for first in f.values():
-                for g in first.values():
-                    if g.attrs.get(COMPLETE, False):
-                        found.append((str(g.attrs["name0"]), str(g.attrs["name1"])))
-        return list(dict.fromkeys(found))  # hloc's soft links reach some groups twice
+            for first in f.keys():
+                outer = _group(f, first)
+                for second in outer.keys() if outer is not None else ():
+                    g = _complete_group(outer, second)
+                    if g is not None:
+                        found.append((_text_attr(self.path, g, "name0"), _text_attr(self.path, g, "name1")))
+        return found
+
+
+_GEOMETRY_SHAPES = {"F": (3, 3), "E": (3, 3), "R": (3, 3), "t": (3,), "K0": (3, 3), "K1": (3, 3)}
+
+
+def _geometry(path: Path, g: h5py.Group, key: str) -> np.ndarray | None:
+    """F, E, R, t, K0 or K1 of a pair, None when not stored; checked as `_array` does."""
+    if key not in g:
+        return None
+    value = _array(path, g, key, width=None if key == "t" else 3).astype(np.float64)
+    if value.shape != _GEOMETRY_SHAPES[key]:
+        raise damaged(path, f"{g.name}/{key} has shape {value.shape}")
+    return value
+
+
+def _text_attr(path: Path, g: h5py.Group, key: str) -> str:
+    value = g.attrs.get(key)
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if not isinstance(value, str) or not value:
+        raise damaged(path, f"{g.name} has no {key} attribute")
+    return value
+
+
+def _json_attr(path: Path, g: h5py.Group, key: str) -> Any:
+    try:
+        return json.loads(_text_attr(path, g, key))
+    except ValueError:
+        raise damaged(path, f"{g.name} attribute {key} is not JSON") from None
+
+
+def _image_size(path: Path, g: h5py.Group) -> tuple[int, int]:
+    value = np.asarray(g.attrs.get("image_size", ()))
+    if value.shape != (2,) or value.dtype.kind not in "iu" or value.min() < 1:
+        raise damaged(path, f"{g.name} attribute image_size is {value.tolist()!r}, not a width and a height")
+    return int(value[0]), int(value[1])
 
 
 def _hloc_matches(result: Any) -> tuple[np.ndarray, np.ndarray]:

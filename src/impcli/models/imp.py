@@ -633,9 +633,15 @@ def _check_tensors(path: Path, config: IMPConfig, state: Any) -> None:
         raise ImpError(f"{path} does not fit the IMP network its config describes: {len(missing)} missing and "
                        f"{len(unexpected)} unexpected tensors (e.g. {example!r})")
     for name, shape in expected.items():
-        if tuple(state[name].shape) != shape:
+        tensor = state[name]
+        if tuple(tensor.shape) != shape:
             raise ImpError(f"{path} does not fit the IMP network its config describes: tensor {name!r} has "
-                           f"shape {tuple(state[name].shape)}, the config needs {shape}")
+                           f"shape {tuple(tensor.shape)}, the config needs {shape}")
+        if tensor.is_complex():
+            raise ImpError(f"bad matcher weights {path}: tensor {name!r} holds {tensor.dtype}, not real numbers")
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            # A diverged training run saves NaN: the network would match nothing, silently.
+            raise ImpError(f"bad matcher weights {path}: tensor {name!r} holds NaN or infinite values")
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> IMP:
