@@ -44,6 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import ImpError
 from .groundtruth import ground_truth_matches
 from .synthetic import CameraRange, TextureBank, generate_pair, repeated_probability
 
@@ -293,6 +294,73 @@ def build_cache(out_dir: str | Path, start_seed: int, num_pairs: int, workers: i
     return sorted(paths)
 
 
+_PER_PAIR = {"seeds": (), "image_size0": (2,), "image_size1": (2,), "K0": (3, 3), "K1": (3, 3), "R": (3, 3),
+             "t": (3,)}
+_PER_KEYPOINT = {"keypoints": (2,), "scores": (), "unmatched": ()}
+
+
+def _damaged_shard(path: Path, what: str) -> ImpError:
+    return ImpError(f"training cache shard {path} is damaged ({what}); delete it and build the cache again")
+
+
+def _read_shard(path: Path, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of a shard (all, or `keys`), without pickles; ImpError for a damaged file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys or () if k not in z.files]
+            if missing:
+                raise _damaged_shard(path, f"no {missing[0]}")
+            return {k: z[k] for k in (keys or z.files)}
+    except ImpError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - zipfile and numpy raise many types for a bad file
+        raise _damaged_shard(path, f"{type(exc).__name__}: {exc}".splitlines()[0]) from None
+
+
+def check_shard(path: Path, z: dict[str, np.ndarray]) -> None:
+    """ImpError unless the shard's arrays fit the layout of the module docstring: every key,
+    shapes that agree, finite numbers, slices in order and match indices inside their pair."""
+    for key in [*_PER_PAIR, "match_offsets", "matches"] + [f"{k}{v}" for k in (*_PER_KEYPOINT, "offsets",
+                                                                          "descriptors") for v in (0, 1)]:
+        if key not in z:
+            raise _damaged_shard(path, f"no {key}")
+        if z[key].dtype.kind not in "biuf":
+            raise _damaged_shard(path, f"{key} holds {z[key].dtype}, not numbers")
+        if z[key].dtype.kind == "f" and not np.all(np.isfinite(z[key])):
+            raise _damaged_shard(path, f"{key} holds NaN or infinite values")
+    pairs = len(z["seeds"])
+    for key, shape in _PER_PAIR.items():
+        if z[key].shape != (pairs, *shape):
+            raise _damaged_shard(path, f"{key} has shape {z[key].shape}, not {(pairs, *shape)}")
+    counts = {}
+    for v in (0, 1):
+        points = len(z[f"keypoints{v}"])
+        counts[v] = _slices(path, z[f"offsets{v}"], pairs, points, f"offsets{v}")
+        for key, shape in _PER_KEYPOINT.items():
+            if z[f"{key}{v}"].shape != (points, *shape):
+                raise _damaged_shard(path, f"{key}{v} has shape {z[f'{key}{v}'].shape}, not {(points, *shape)}")
+        if z[f"descriptors{v}"].ndim != 2 or len(z[f"descriptors{v}"]) != points:
+            raise _damaged_shard(path, f"descriptors{v} has shape {z[f'descriptors{v}'].shape}")
+    matches = z["matches"]
+    if matches.ndim != 2 or matches.shape[1] != 2 or matches.dtype.kind not in "iu":
+        raise _damaged_shard(path, f"matches has shape {matches.shape} and type {matches.dtype}")
+    per_pair = _slices(path, z["match_offsets"], pairs, len(matches), "match_offsets")
+    owner = np.repeat(np.arange(pairs), per_pair)
+    for v in (0, 1):
+        if len(matches) and (matches[:, v].min() < 0 or np.any(matches[:, v] >= counts[v][owner])):
+            raise _damaged_shard(path, f"matches index keypoints{v} outside their pair")
+
+
+def _slices(path: Path, offsets: np.ndarray, pairs: int, total: int, name: str) -> np.ndarray:
+    """The per-pair counts that `offsets` (P + 1, from 0 to `total`, in order) slice."""
+    if offsets.shape != (pairs + 1,) or offsets.dtype.kind not in "iu":
+        raise _damaged_shard(path, f"{name} has shape {offsets.shape} and type {offsets.dtype}")
+    counts = np.diff(offsets.astype(np.int64))
+    if offsets[0] != 0 or offsets[-1] != total or np.any(counts < 0):
+        raise _damaged_shard(path, f"{name} does not slice its {total} rows in order")
+    return counts
+
+
 class CachedPairs:
     """Random access to the pairs of a cache folder, as dicts of numpy arrays.
 
@@ -319,8 +387,9 @@ class CachedPairs:
         known = set(self.shards)
         new = sorted(p for p in self.root.glob(_SHARD_GLOB) if p not in known)
         for path in new:
-            with np.load(path) as z:
-                seeds = z["seeds"]
+            seeds = _read_shard(path, ("seeds",))["seeds"]
+            if seeds.ndim != 1 or seeds.dtype.kind not in "iu":
+                raise _damaged_shard(path, f"seeds has shape {seeds.shape} and type {seeds.dtype}")
             s = len(self.shards)
             self.shards.append(path)
             self._index += [(s, i) for i in range(len(seeds))]
@@ -333,8 +402,8 @@ class CachedPairs:
     def _shard(self, s: int) -> dict[str, np.ndarray]:
         data = self._loaded.get(s)
         if data is None:
-            with np.load(self.shards[s]) as z:
-                data = {k: z[k] for k in z.files}
+            data = _read_shard(self.shards[s])
+            check_shard(self.shards[s], data)
             self._loaded[s] = data
             if self._max is not None and len(self._loaded) > self._max:
                 self._loaded.popitem(last=False)
