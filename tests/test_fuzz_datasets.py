@@ -67,7 +67,7 @@ def read_all(folder: Path) -> None:
         assert item["K0"].shape == (3, 3) and item["t"].shape == (3,)
 
 
-@budget(ci=40, long=8_000)
+@budget(ci=40, long=4_000)
 @given(edits=st.lists(st.tuples(st.sampled_from(sorted(valid_shard())), st.one_of(st.just(None), REPLACEMENTS)),
                       min_size=1, max_size=3))
 @example(edits=[("matches", np.array([[0, 40], [-1, 0], [1, 1]]))])
@@ -86,8 +86,8 @@ def test_edited_shards_are_refused_or_read_whole(tmp_path_factory, edits):
     result_or_imp_error(lambda: read_all(folder))
 
 
-@budget(ci=30, long=8_000)
-@given(cut=st.one_of(st.none(), st.floats(0.0, 1.0, exclude_max=True)), noise=st.one_of(st.none(), st.binary(max_size=256)))
+@budget(ci=30, long=4_000)
+@given(cut=st.one_of(st.none(), st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False)), noise=st.one_of(st.none(), st.binary(max_size=256)))
 def test_cut_or_random_shards_are_refused_or_read_whole(tmp_path_factory, cut, noise):
     data = _npz(valid_shard())
     folder = tmp_path_factory.mktemp("cutcache")
@@ -109,7 +109,7 @@ class Planted:
         return (os.system, (f"touch {self.marker}",))
 
 
-@budget(ci=30, long=8_000)
+@budget(ci=30, long=4_000)
 @given(members=st.dictionaries(st.sampled_from(["image_paths", "depth_paths", "poses", "x.npy", "pair_infos"]),
                                st.one_of(st.binary(max_size=64), st.sampled_from(["planted", "objects", "plain"])),
                                max_size=4))

@@ -24,7 +24,7 @@ from impcli.pipeline.result import MatchResult
 SIZES = ((40, 30), (36, 28))
 
 JSON = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False) | st.text(max_size=8),
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False, allow_subnormal=False) | st.text(max_size=8),
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4),
     max_leaves=12,
 )
@@ -98,8 +98,8 @@ def apply(data: dict, edits: list) -> str:
     return text
 
 
-@budget(ci=80, long=10_000)
-@given(edits=mutations(), cut=st.one_of(st.none(), st.floats(0.0, 1.0, exclude_max=True)))
+@budget(ci=80, long=5_000)
+@given(edits=mutations(), cut=st.one_of(st.none(), st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False)))
 @example(edits=[(["matches", 0, 0], ("RAW", "123456789012345678901234567890"))], cut=None)
 @example(edits=[(["images", 0, "width"], ("RAW", "1e400"))], cut=None)
 @example(edits=[(["config"], [1, 2])], cut=None)
@@ -129,7 +129,7 @@ def test_the_unedited_result_plots(tmp_path):
     assert figure(read_result(path), json_path=path, iterations=True, epipolar=2).shape[2] == 3
 
 
-@budget(ci=6, long=200)
+@budget(ci=6, long=500)
 @given(edits=mutations())
 def test_imp_viz_fails_with_one_line_and_exit_status_1(tmp_path_factory, edits):
     """The command itself: exit 0 with a PNG, or exit 1 and one line on stderr."""

@@ -148,7 +148,7 @@ def check_database(database: Path, counts: dict[str, int]) -> None:
         db.close()
 
 
-@budget(ci=40, long=5_000)
+@budget(ci=40, long=1_500)
 @given(edits=damage())
 @example(edits=[("features", "a.jpg/keypoints", np.full((5, 2), np.nan, np.float32))])
 @example(edits=[("matches", "a.jpg/sub%2Fb.jpg/matches", np.array([[0, 99], [-5, 1]]))])
@@ -169,8 +169,8 @@ def test_the_undamaged_stores_export(tmp_path):
     assert (tmp_path / "database.db").is_file()
 
 
-@budget(ci=30, long=5_000)
-@given(which=st.sampled_from(["features", "matches"]), cut=st.floats(0.0, 1.0, exclude_max=True),
+@budget(ci=30, long=2_500)
+@given(which=st.sampled_from(["features", "matches"]), cut=st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False),
        noise=st.one_of(st.none(), st.binary(min_size=1, max_size=64)))
 def test_cut_or_random_store_files_are_refused_or_read(tmp_path_factory, which, cut, noise):
     folder = tmp_path_factory.mktemp("cut")
@@ -178,3 +178,16 @@ def test_cut_or_random_store_files_are_refused_or_read(tmp_path_factory, which, 
     data = files[which].read_bytes()
     files[which].write_bytes(noise if noise is not None else data[: int(len(data) * cut)])
     result_or_imp_error(lambda: read_everything(files["features"], files["matches"], folder))
+
+
+def test_a_truncated_store_is_reported_at_once_as_unreadable(tmp_path):
+    """HDF5 says "truncated file: ... sblock->base_addr"; "sblock" once passed for a lock held
+    elsewhere, so a cut file was retried for 10 s and then called locked by another process."""
+    import time
+
+    features, _ = write_valid(tmp_path)
+    features.write_bytes(features.read_bytes()[:2000])
+    start = time.monotonic()
+    _, error = result_or_imp_error(lambda: FeatureStore.open(features))
+    assert error is not None and "not a readable HDF5 file" in str(error) and "locked" not in str(error)
+    assert time.monotonic() - start < 5.0

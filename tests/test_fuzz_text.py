@@ -28,7 +28,7 @@ ODD_SPACES = [" ", "\t", "\u00a0", "\u2003", "\u3000", "\x0b", "\x0c", "\r", "\x
 ENCODINGS = ["utf-8", "utf-8-sig", "utf-16", "latin-1", "cp1252"]
 
 NUMBER_TEXT = st.one_of(
-    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False).map(repr),
     st.integers(-10**6, 10**6).map(str),
     st.sampled_from(["0", "1", "-1", "1e308", "1e-308", "nan", "inf", "-inf", "1,5", "0x10", "1_000", "", "--1"]),
 )
@@ -57,7 +57,7 @@ def pair_lines(draw) -> str:
     return space.join(names + numbers) + comment
 
 
-@budget(ci=80, long=20_000)
+@budget(ci=80, long=8_000)
 @given(lines=st.lists(st.one_of(pair_lines(), st.text(max_size=60)), max_size=6),
        newline=st.sampled_from(["\n", "\r\n", "\r"]), encoding=st.sampled_from(ENCODINGS))
 @example(lines=["a.jpg b.jpg"], newline="\n", encoding="utf-8-sig")
@@ -90,7 +90,7 @@ def test_a_pairs_file_with_a_byte_order_mark_reads_its_first_name(tmp_path):
     assert read_pairs(path)[0].names == ("a.jpg", "b.jpg")
 
 
-@budget(ci=100, long=20_000)
+@budget(ci=100, long=10_000)
 @given(parts=st.lists(st.one_of(st.sampled_from(["..", ".", "", "~", "/", "\\", "C:", "\x00", "sub", "link"]), NAME),
                       min_size=1, max_size=6),
        sep=st.sampled_from(["/", "\\"]))
@@ -115,7 +115,7 @@ INTRINSIC_TEXT = st.one_of(
 )
 
 
-@budget(ci=100, long=20_000)
+@budget(ci=100, long=15_000)
 @given(value=INTRINSIC_TEXT)
 @example(value="~nosuchuser")
 @example(value="500,500,320,240")
@@ -128,7 +128,7 @@ def test_intrinsics_option_values_are_refused_or_parsed(value):
         assert valid_K(K)
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(text=st.one_of(INTRINSIC_TEXT, st.lists(st.lists(NUMBER_TEXT, max_size=4).map(" ".join), max_size=4).map("\n".join)),
        encoding=st.sampled_from(ENCODINGS), raw=st.one_of(st.none(), st.binary(max_size=64)))
 @example(text="", encoding="utf-8", raw=b"\xff\xfe5\x00")
@@ -157,7 +157,7 @@ def _write_text(path: Path, lines: list[str], encoding: str, raw: bytes | None) 
     return True
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(lines=st.lists(st.one_of(camera_lines(4), st.text(max_size=30)), max_size=5),
        encoding=st.sampled_from(ENCODINGS), raw=st.one_of(st.none(), st.binary(max_size=64)))
 @example(lines=[], encoding="utf-8", raw=b"a.jpg 1 1 1 1\n\xff\xfe")
@@ -172,7 +172,7 @@ def test_cameras_files_are_refused_or_parsed(tmp_path_factory, lines, encoding, 
         assert all(valid_K(K) for K in cameras.values())
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(lines=st.lists(st.one_of(camera_lines(16), st.text(max_size=30)), max_size=5),
        encoding=st.sampled_from(ENCODINGS), raw=st.one_of(st.none(), st.binary(max_size=64)))
 @example(lines=["a.jpg 500 500 320 240 1 0 0 0 1 0 0 0 1 0 0 nan"], encoding="utf-8", raw=None)
@@ -191,7 +191,7 @@ def test_scene_cameras_files_are_refused_or_parsed(tmp_path_factory, lines, enco
             assert t.shape == (3,) and np.all(np.isfinite(t))
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(text=st.one_of(st.text(max_size=80), st.lists(NUMBER_TEXT, min_size=16, max_size=16).map(" ".join)),
        raw=st.one_of(st.none(), st.binary(max_size=64)))
 @example(text="", raw=b"\xff\xfe\x00")

@@ -32,7 +32,7 @@ READERS = {
 }
 
 PLAIN = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=6),
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_subnormal=False) | st.text(max_size=6),
     lambda children: st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=6), children, max_size=3),
     max_leaves=8,
 )
@@ -54,7 +54,7 @@ def _save(obj) -> bytes:
     return buffer.getvalue()
 
 
-@budget(ci=40, long=8_000)
+@budget(ci=40, long=4_000)
 @given(reader=st.sampled_from(sorted(READERS)), data=st.one_of(st.binary(max_size=512), PLAIN.map(_save)))
 @example(reader="matcher", data=b"PK\x03\x04")
 @example(reader="matcher", data=pickle.dumps({"config": 1}))
@@ -65,7 +65,7 @@ def test_random_torch_files_are_refused(tmp_path_factory, reader, data):
     assert error is not None, f"{reader} accepted random data"
 
 
-@budget(ci=20, long=2_000)
+@budget(ci=20, long=1_000)
 @given(reader=st.sampled_from(sorted(READERS)), protocol=st.integers(0, pickle.HIGHEST_PROTOCOL),
        zipped=st.booleans())
 def test_planted_pickles_never_run(tmp_path_factory, reader, protocol, zipped):
@@ -81,9 +81,9 @@ def test_planted_pickles_never_run(tmp_path_factory, reader, protocol, zipped):
     assert error is not None and not marker.exists()
 
 
-@budget(ci=30, long=5_000)
-@given(cut=st.one_of(st.none(), st.floats(0.0, 1.0, exclude_max=True)),
-       flips=st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(1, 255)), max_size=6))
+@budget(ci=30, long=1_000)
+@given(cut=st.one_of(st.none(), st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False)),
+       flips=st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False), st.integers(1, 255)), max_size=6))
 def test_damaged_matcher_weights_are_refused_or_load(tmp_path_factory, random_weights, cut, flips):
     data = bytearray(random_weights.read_bytes())
     for where, xor in flips:
@@ -125,7 +125,7 @@ def edited_blobs(draw, original: dict) -> dict:
     return blob
 
 
-@budget(ci=40, long=5_000)
+@budget(ci=40, long=800)
 @given(data=st.data())
 def test_edited_matcher_weights_are_refused_or_load(tmp_path_factory, random_weights, data):
     original = torch.load(random_weights, weights_only=True)

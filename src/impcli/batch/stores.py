@@ -125,7 +125,7 @@ def _open_h5(path: Path, mode: str) -> Iterator[h5py.File]:
             if mode == "r" and not path.exists():
                 raise
             # HDF5 locks open files; a reader elsewhere (h5ls, a notebook) holds it briefly.
-            if "lock" in str(exc).lower():
+            if "unable to lock file" in str(exc).lower():
                 if time.monotonic() > deadline:
                     raise ImpError(f"{path} is locked by another process; close it and rerun") from None
                 time.sleep(0.1)
