@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from hypothesis import HealthCheck, settings
@@ -74,3 +75,14 @@ def result_or_imp_error(read: Callable[[], Any]) -> tuple[Any, ImpError | None]:
         assert "\n" not in message.strip(), f"an ImpError of several lines: {message!r}"
         assert "Traceback" not in message
         return None, exc
+
+
+class Planted:
+    """A pickle bomb: unpickled in full, it would create the file `marker` (a readable proof
+    that the pickle ran; the readers must refuse it unrun)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))

@@ -8,7 +8,6 @@ ImpError line; a planted pickle never runs.
 from __future__ import annotations
 
 import io
-import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from fuzzing import budget, result_or_imp_error
+from fuzzing import Planted, budget, result_or_imp_error
 from impcli.datasets.cache import load_cache
 from impcli.datasets.safe_npz import load_npz
 
@@ -101,12 +100,6 @@ def test_the_unedited_shard_reads(tmp_path):
     assert len(load_cache(tmp_path)) == 2
 
 
-class Planted:
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
 
 
 @budget(ci=30, long=4_000)

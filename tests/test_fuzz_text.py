@@ -7,7 +7,6 @@ Each either returns a correct result (checked here) or raises one ImpError line.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np

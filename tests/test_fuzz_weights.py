@@ -10,15 +10,13 @@ pickle never runs.
 from __future__ import annotations
 
 import io
-import os
 import pickle
-from pathlib import Path
 
 import torch
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from fuzzing import budget, result_or_imp_error
+from fuzzing import Planted, budget, result_or_imp_error
 from impcli.features.aliked import load_aliked_net
 from impcli.features.superpoint import load_superpoint_net
 from impcli.models.imp import load_weights
@@ -38,14 +36,6 @@ PLAIN = st.recursive(
 )
 
 
-class Planted:
-    """Unpickled in full, this would create the file `marker`."""
-
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
 
 
 def _save(obj) -> bytes:
