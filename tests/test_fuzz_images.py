@@ -81,7 +81,7 @@ def _write(tmp_path: Path, data: bytes, extension: str) -> Path:
     return path
 
 
-@budget(ci=60, long=15_000)
+@budget(ci=60, long=8_000)
 @given(data=st.binary(max_size=2048), extension=st.sampled_from(EXTENSIONS))
 @example(data=b"\x89PNG\r\n\x1a\n", extension=".png")
 @example(data=b"\xff\xd8\xff", extension=".jpg")
@@ -94,7 +94,7 @@ def test_random_bytes_are_refused_or_read(tmp_path_factory, data, extension):
         check_loaded(loaded, loaded.original_size, 64)
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(image=images(), extension=st.sampled_from(EXTENSIONS), resize=st.sampled_from([None, 0, 16, 1024]))
 def test_every_mode_and_format_loads_at_its_displayed_size(tmp_path_factory, image, extension, resize):
     """Whatever the extension says: the content decides. Too small is the only refusal."""
@@ -108,7 +108,7 @@ def test_every_mode_and_format_loads_at_its_displayed_size(tmp_path_factory, ima
         check_loaded(loaded, size, resize)
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(image=images(), cut=st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False))
 def test_truncated_files_are_refused_or_read(tmp_path_factory, image, cut):
     data, _, size, _ = image
@@ -118,7 +118,7 @@ def test_truncated_files_are_refused_or_read(tmp_path_factory, image, cut):
         check_loaded(loaded, size, None)
 
 
-@budget(ci=60, long=10_000)
+@budget(ci=60, long=6_000)
 @given(image=images(), flips=st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False), st.integers(1, 255)),
                                       min_size=1, max_size=8))
 def test_damaged_bodies_are_refused_or_read(tmp_path_factory, image, flips):

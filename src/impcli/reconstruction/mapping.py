@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -282,12 +284,39 @@ def is_model_folder(folder: str | os.PathLike[str]) -> bool:
     return any((Path(folder) / f"images.{ext}").is_file() for ext in ("bin", "txt"))
 
 
+#: Seconds a model may take to read in the check, plus this many per megabyte of its files:
+#: pycolmap reads about 100 MB/s, so only a reader that is stuck runs past it.
+_READ_CHECK_S, _READ_CHECK_S_PER_MB = 20.0, 0.5
+
+_READ_IN_CHILD = "import sys, pycolmap; pycolmap.Reconstruction(sys.argv[1])"
+
+
+def _check_model_readable(path: Path) -> None:
+    """ImpError when pycolmap cannot read the model without hanging or crashing.
+
+    pycolmap's binary reader takes the counts of a truncated file from past its end and
+    loops on them forever (a points3D.bin of 0 bytes does); so the model is first read in a
+    child process with a time limit, which also keeps a crash of the reader out of ours.
+    """
+    size_mb = sum(p.stat().st_size for p in path.iterdir() if p.is_file()) / 1e6
+    limit = _READ_CHECK_S + _READ_CHECK_S_PER_MB * size_mb
+    try:
+        child = subprocess.run([sys.executable, "-c", _READ_IN_CHILD, str(path)], capture_output=True, timeout=limit)
+    except subprocess.TimeoutExpired:
+        raise ImpError(f"cannot read the model in {path}: its reader was still running after {limit:.0f} s "
+                       "(a truncated or damaged file?)") from None
+    if child.returncode < 0:
+        raise ImpError(f"cannot read the model in {path}: its reader crashed (signal {-child.returncode}); "
+                       "the files are damaged")
+
+
 def read_model(model_dir: str | os.PathLike[str]) -> Any:
     """A COLMAP model folder (binary or text) as a pycolmap.Reconstruction, or one ImpError."""
     pycolmap = import_pycolmap()
     path = Path(model_dir)
     if not path.is_dir():
         raise ImpError(f"model folder not found: {model_dir}")
+    _check_model_readable(path)
     try:
         return pycolmap.Reconstruction(str(path))
     except Exception as exc:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors
