@@ -84,3 +84,23 @@ def test_imp_batch_with_damaged_files_in_its_folder_is_one_line(tmp_path_factory
     run = invoke(["batch", pairs, "--images", images, "--out", out, "-q", *FAST_OPTIONS])
     one_line_or_success(run, ok=(0, 2))
     no_temporary_files(folder)
+
+
+def test_pillow_warnings_about_a_damaged_file_do_not_bury_the_error_line(tmp_path, random_weights, herzjesu):
+    """A TIFF cut after its header made Pillow print "Corrupt EXIF data" (two lines of warning)
+    before the one error line; a real process, since pytest would capture the warning."""
+    import io
+    import os
+    import subprocess
+    import sys
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.zeros((30, 40, 3), np.uint8)).save(buffer, "TIFF")
+    cut = tmp_path / "cut.tif"
+    cut.write_bytes(buffer.getvalue()[:8])
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=str(Path(__file__).parents[1] / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    run = subprocess.run([sys.executable, "-m", "impcli", "match", str(cut), str(herzjesu[0]), "--weights",
+                          str(random_weights), *FAST_OPTIONS], env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1 and run.stderr.strip().splitlines() == [run.stderr.strip()], run.stderr
+    assert run.stderr.startswith("Error: unknown or corrupt image format")

@@ -251,11 +251,21 @@ def _strict_pillow() -> Iterator[None]:
     previous = ImageFile.LOAD_TRUNCATED_IMAGES
     ImageFile.LOAD_TRUNCATED_IMAGES = False
     try:
-        with warnings.catch_warnings():
+        with quiet_pillow():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             yield
     finally:
         ImageFile.LOAD_TRUNCATED_IMAGES = previous
+
+
+@contextmanager
+def quiet_pillow() -> Iterator[None]:
+    """Silence the UserWarnings Pillow prints about damaged files ("Corrupt EXIF data", "Truncated
+    File Read"): the file is then read or refused with one ImpError line, and two lines of
+    warning on stderr before that line would only bury it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"PIL(\.|$)")
+        yield
 
 
 def _oriented(image: Image.Image) -> Image.Image:

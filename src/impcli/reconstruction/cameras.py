@@ -26,6 +26,7 @@ from PIL import Image
 from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
 from ..io.colmap import ColmapImage, colmap_camera
+from ..io.images import quiet_pillow
 from ..io.text import read_text
 from .mapping import import_pycolmap
 
@@ -64,11 +65,11 @@ def exif_focal_pixels(path: str | os.PathLike[str]) -> float | None:
     EXIF) give None: the focal length is then guessed and refined.
     """
     try:
-        with Image.open(path) as image:
+        with quiet_pillow(), Image.open(path) as image:
             exif = image.getexif()
             focal35 = exif.get_ifd(_EXIF_IFD).get(_FOCAL_35MM) or exif.get(_FOCAL_35MM)
             width, height = image.size
-    except (OSError, ValueError, SyntaxError):
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
         return None
     try:
         focal35 = float(focal35) if focal35 is not None else 0.0
@@ -82,10 +83,10 @@ def exif_focal_pixels(path: str | os.PathLike[str]) -> float | None:
 def _image_size(path: Path) -> tuple[int, int]:
     """(width, height) as the features see it: after the EXIF orientation is applied."""
     try:
-        with Image.open(path) as image:
+        with quiet_pillow(), Image.open(path) as image:
             width, height = image.size
             orientation = image.getexif().get(0x0112, 1)
-    except (OSError, ValueError, SyntaxError) as exc:
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise ImpError(f"cannot read {path}: {exc}") from None
     return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
 

@@ -41,7 +41,9 @@ _SHIFT = 4
 
 def load_rgb(path: str | os.PathLike[str]) -> np.ndarray:
     """An image file as RGB uint8, EXIF orientation applied (the frame keypoints refer to)."""
-    with Image.open(path) as image:
+    from ..io.images import quiet_pillow
+
+    with quiet_pillow(), Image.open(path) as image:
         image = ImageOps.exif_transpose(image)
         if image.mode in ("I;16", "I;16B", "I;16L", "I"):
             # 16-bit grey: scale to 8 bits by its own range rather than clipping.
