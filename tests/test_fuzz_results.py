@@ -20,6 +20,7 @@ from fuzzing import budget, result_or_imp_error
 from impcli.cli.main import cli
 from impcli.cli.viz import figure, read_result
 from impcli.pipeline.result import MatchResult
+from impcli.pipeline.trace import BlockEntry, PoseGuidedEntry
 
 SIZES = ((40, 30), (36, 28))
 
@@ -46,8 +47,7 @@ def valid_result(folder: Path) -> dict:
         keypoints0=k0, keypoints1=k1, matches=np.array([[0, 1], [2, 3], [5, 4]]), scores=np.array([0.9, 0.5, 0.2]),
         inliers=np.array([True, False, True]), image_size0=SIZES[0], image_size1=SIZES[1],
         F=np.array([[0, -1e-3, 0.1], [1e-3, 0, -0.2], [-0.1, 0.2, 1.0]]), R=np.eye(3), t=np.array([1.0, 0, 0]),
-        iterations=[{"block": 0, "keypoints0": 6, "keypoints1": 5, "matches": 3, "inliers": 2},
-                    {"stage": "pose_guided", "matches": 3}],
+        iterations=[BlockEntry(1, 6, 5, matches=3, inliers=2), PoseGuidedEntry(1, 3)],
         flags=["few_keypoints"], reasons={"few_keypoints": "six"}, timing={"total": 0.1},
         config={"mode": "imp"}, paths=(paths[0], paths[1]),
     )

@@ -21,6 +21,7 @@ from fuzzing import budget, result_or_imp_error
 from impcli.batch.colmap import export_colmap
 from impcli.batch.stores import FeatureStore, MatchStore, escape_name, pair_key
 from impcli.features.base import Features
+from impcli.pipeline.trace import BlockEntry
 
 SETTINGS = {"features": "rootsift", "max_keypoints": 8}
 NAMES = ("a.jpg", "sub/b.jpg")
@@ -40,7 +41,7 @@ def write_valid(folder: Path) -> tuple[Path, Path]:
     result = SimpleNamespace(
         matches=np.array([[0, 1], [2, 3], [4, 0]]), scores=np.array([0.9, 0.4, 0.2]), inliers=np.array([1, 0, 1]),
         keypoints0=np.zeros((5, 2)), F=np.eye(3)[::-1], E=None, R=None, t=None, num_matches=3, num_inliers=2,
-        iterations=[{"block": 1}], flags=[], timing={}, config={},
+        iterations=[BlockEntry(1, 5, 4, matches=3)], flags=[], timing={}, config={},
     )
     matches.write(*NAMES, result)
     return features.path, matches.path

@@ -40,7 +40,7 @@ from .. import __version__
 from ..errors import ImpError
 from ..features.base import Features
 from ..io.results import to_json
-from ..pipeline.trace import trace_to_dicts
+from ..pipeline.trace import trace_from_dicts, trace_to_dicts
 
 #: Written last in every group: a group without it was interrupted and is rewritten.
 COMPLETE = "complete"
@@ -408,6 +408,10 @@ class MatchStore(_H5Store):
                 out[k] = _geometry(self.path, g, k)
             for k in _JSON_ATTRS:
                 out[k] = _json_attr(self.path, g, k)
+            try:
+                trace_from_dicts(out["iterations"])  # what a reader of the trace will do
+            except (KeyError, TypeError, ValueError, OverflowError, AttributeError):
+                raise damaged(self.path, f"{g.name} attribute iterations is not a trace") from None
             return out
 
     def copy_from(self, source: "MatchStore", name0: str, name1: str) -> None:

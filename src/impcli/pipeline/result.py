@@ -165,21 +165,13 @@ def check_result(result: MatchResult) -> None:
     _check_trace(result)
 
 
-#: The counts of a trace entry: whole numbers, at least 0 (or null).
-_TRACE_COUNTS = ("block", "keypoints0", "keypoints1", "matches", "inliers")
-
-
 def _check_trace(result: MatchResult) -> None:
-    """The per-block trace, flags and image paths: the types the plot and the titles read."""
+    """The trace, flags and image paths: the types the plot and the titles read."""
     from ..errors import ImpError
 
     for number, entry in enumerate(result.iterations):
-        if not isinstance(entry, dict):
-            raise ImpError(f"iterations[{number}] must be an object, got {type(entry).__name__}")
-        for key in _TRACE_COUNTS:
-            value = entry.get(key)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
-                raise ImpError(f"iterations[{number}].{key} must be a whole number >= 0, got {value!r}")
+        if not isinstance(entry, (BlockEntry, PoseGuidedEntry)):
+            raise ImpError(f"iterations[{number}] is not a trace entry but a {type(entry).__name__}")
     if not all(isinstance(flag, str) for flag in result.flags):
         raise ImpError("flags must be a list of strings")
     if not all(path is None or isinstance(path, str) for path in result.paths):
