@@ -112,10 +112,16 @@ def intrinsics_from_array(K: np.ndarray) -> np.ndarray:
         raise ImpError("intrinsics contain NaN or infinity")
     if K[2, 2] == 0.0:
         raise ImpError("intrinsics: K[2, 2] must be non-zero")
-    K = K / K[2, 2]
+    with np.errstate(over="ignore"):
+        K = K / K[2, 2]
+    if not np.all(np.isfinite(K)):  # a tiny K[2, 2] overflows the others
+        raise ImpError("intrinsics: K[2, 2] is too small to divide by")
+    # K[1, 0] is a pixel quantity (relative to the focal length); the last row, after the
+    # division, must be 0 0 1 on its own scale.
     scale = max(abs(K[0, 0]), abs(K[1, 1]), 1.0)
-    if max(abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1])) > 1e-9 * scale:
+    if abs(K[1, 0]) > 1e-9 * scale or max(abs(K[2, 0]), abs(K[2, 1])) > 1e-9:
         raise ImpError("intrinsics must be upper triangular: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    K[1, 0] = K[2, 0] = K[2, 1] = 0.0  # exactly, below the tolerance
     if not (K[0, 0] > 0 and K[1, 1] > 0):
         raise ImpError(f"intrinsics: focal lengths must be positive, got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
     return K
