@@ -73,6 +73,7 @@ def read_all(folder: Path) -> None:
 @example(edits=[("keypoints0", None)])
 @example(edits=[("offsets0", np.array([0, 3, 99]))])
 @example(edits=[("keypoints0", np.full((5, 2), np.nan, np.float32))])
+@example(edits=[("keypoints0", np.array(2.0))])  # a 0-d array: len() raised TypeError
 def test_edited_shards_are_refused_or_read_whole(tmp_path_factory, edits):
     arrays = valid_shard()
     for key, value in edits:

@@ -159,3 +159,11 @@ def test_exif_orientation_gives_the_displayed_size(tmp_path, orientation):
     Image.new("RGB", (30, 12), (200, 10, 10)).save(path, exif=exif.tobytes())
     expected = (12, 30) if orientation >= 5 else (30, 12)
     assert load_image(path, resize=None).original_size == expected
+
+
+def test_white_reads_as_one_not_more(tmp_path):
+    """The luma weights sum to 1 + 1e-7 in float32; white read 1.0000001 (found by the long run)."""
+    path = tmp_path / "white.png"
+    Image.new("RGB", (8, 6), (255, 255, 255)).save(path)
+    assert load_image(path, resize=None).gray.max() == 1.0
+    assert load_image(np.ones((6, 8, 3), np.float32), resize=None).gray.max() == 1.0

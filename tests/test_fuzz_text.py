@@ -120,6 +120,7 @@ INTRINSIC_TEXT = st.one_of(
 @example(value="500,500,320,240")
 @example(value="1000000000,0,0,0,1,0,0,1,1")  # K[2, 1] = 1 passed a tolerance scaled by fx
 @example(value="100,0,0,0,1,0,0,0,1E-307")  # dividing by K[2, 2] overflowed to inf
+@example(value=":\n")  # quoted in the error, the line break made it two lines
 def test_intrinsics_option_values_are_refused_or_parsed(value):
     K, error = result_or_imp_error(lambda: parse_intrinsics(value, "--K0"))
     if error is None:

@@ -47,6 +47,7 @@ def _save(obj) -> bytes:
 @budget(ci=40, long=4_000)
 @given(reader=st.sampled_from(sorted(READERS)), data=st.one_of(st.binary(max_size=512), PLAIN.map(_save)))
 @example(reader="matcher", data=b"PK\x03\x04")
+@example(reader="superpoint", data=_save({"\n0": None}))  # a key with a line break, quoted in the error
 @example(reader="matcher", data=pickle.dumps({"config": 1}))
 def test_random_torch_files_are_refused(tmp_path_factory, reader, data):
     path = tmp_path_factory.mktemp("w") / "weights.pt"
@@ -104,6 +105,8 @@ def edited_blobs(draw, original: dict) -> dict:
             tensor = blob["state_dict"][key]
             if not isinstance(tensor, torch.Tensor) or tensor.ndim == 0:
                 continue  # replaced by an earlier edit
+            if not bool(torch.isfinite(tensor).all()):
+                continue  # made NaN by an earlier edit: not convertible to an integer type
             blob["state_dict"][key] = draw(st.sampled_from([
                 tensor.to(torch.float64), tensor.to(torch.int64), torch.full_like(tensor, float("nan")),
                 torch.full_like(tensor, float("inf")), tensor.reshape(-1), tensor[..., :0], tensor.to(torch.complex64),

@@ -324,6 +324,8 @@ def check_shard(path: Path, z: dict[str, np.ndarray]) -> None:
                                                                           "descriptors") for v in (0, 1)]:
         if key not in z:
             raise _damaged_shard(path, f"no {key}")
+        if z[key].ndim == 0:
+            raise _damaged_shard(path, f"{key} is a single value, not an array")
         if z[key].dtype.kind not in "biuf":
             raise _damaged_shard(path, f"{key} holds {z[key].dtype}, not numbers")
         if z[key].dtype.kind == "f" and not np.all(np.isfinite(z[key])):

@@ -315,10 +315,11 @@ def _gray_from_array(array: np.ndarray, name: str) -> np.ndarray:
         for start in range(0, array.shape[0], _ROWS_PER_CHUNK):
             rows = slice(start, start + _ROWS_PER_CHUNK)
             gray[rows] = _to_unit_range(array[rows], name) @ _LUMA
-        return gray
+        # The weights sum to 1 + 1e-7 in float32: white would read 1.0000001.
+        return np.minimum(gray, 1.0, out=gray)
     unit = _to_unit_range(array, name)
     if unit.ndim == 3:
-        unit = unit @ _LUMA
+        unit = np.minimum(unit @ _LUMA, 1.0)
     return np.ascontiguousarray(unit, dtype=np.float32)
 
 
