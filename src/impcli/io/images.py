@@ -251,11 +251,21 @@ def _strict_pillow() -> Iterator[None]:
     previous = ImageFile.LOAD_TRUNCATED_IMAGES
     ImageFile.LOAD_TRUNCATED_IMAGES = False
     try:
-        with warnings.catch_warnings():
+        with quiet_pillow():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             yield
     finally:
         ImageFile.LOAD_TRUNCATED_IMAGES = previous
+
+
+@contextmanager
+def quiet_pillow() -> Iterator[None]:
+    """Silence the UserWarnings Pillow prints about damaged files ("Corrupt EXIF data", "Truncated
+    File Read"): the file is then read or refused with one ImpError line, and two lines of
+    warning on stderr before that line would only bury it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"PIL(\.|$)")
+        yield
 
 
 def _oriented(image: Image.Image) -> Image.Image:
@@ -305,10 +315,11 @@ def _gray_from_array(array: np.ndarray, name: str) -> np.ndarray:
         for start in range(0, array.shape[0], _ROWS_PER_CHUNK):
             rows = slice(start, start + _ROWS_PER_CHUNK)
             gray[rows] = _to_unit_range(array[rows], name) @ _LUMA
-        return gray
+        # The weights sum to 1 + 1e-7 in float32: white would read 1.0000001.
+        return np.minimum(gray, 1.0, out=gray)
     unit = _to_unit_range(array, name)
     if unit.ndim == 3:
-        unit = unit @ _LUMA
+        unit = np.minimum(unit @ _LUMA, 1.0)
     return np.ascontiguousarray(unit, dtype=np.float32)
 
 

@@ -162,4 +162,18 @@ def check_result(result: MatchResult) -> None:
         value = getattr(result, name)
         if value is not None and (value.shape != shape or not np.all(np.isfinite(value))):
             raise ImpError(f"{name} must be a finite {'x'.join(map(str, shape))} array, got shape {value.shape}")
+    _check_trace(result)
+
+
+def _check_trace(result: MatchResult) -> None:
+    """The trace, flags and image paths: the types the plot and the titles read."""
+    from ..errors import ImpError
+
+    for number, entry in enumerate(result.iterations):
+        if not isinstance(entry, (BlockEntry, PoseGuidedEntry)):
+            raise ImpError(f"iterations[{number}] is not a trace entry but a {type(entry).__name__}")
+    if not all(isinstance(flag, str) for flag in result.flags):
+        raise ImpError("flags must be a list of strings")
+    if not all(path is None or isinstance(path, str) for path in result.paths):
+        raise ImpError("images[].path must be a string or null")
 

@@ -26,6 +26,8 @@ from PIL import Image
 from ..errors import ImpError
 from ..geometry.pose import intrinsics_from_array
 from ..io.colmap import ColmapImage, colmap_camera
+from ..io.images import quiet_pillow
+from ..io.text import read_text
 from .mapping import import_pycolmap
 
 #: Camera modes: `auto` shares one camera when every image has the same size and focal prior.
@@ -63,11 +65,11 @@ def exif_focal_pixels(path: str | os.PathLike[str]) -> float | None:
     EXIF) give None: the focal length is then guessed and refined.
     """
     try:
-        with Image.open(path) as image:
+        with quiet_pillow(), Image.open(path) as image:
             exif = image.getexif()
             focal35 = exif.get_ifd(_EXIF_IFD).get(_FOCAL_35MM) or exif.get(_FOCAL_35MM)
             width, height = image.size
-    except (OSError, ValueError, SyntaxError):
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
         return None
     try:
         focal35 = float(focal35) if focal35 is not None else 0.0
@@ -81,10 +83,10 @@ def exif_focal_pixels(path: str | os.PathLike[str]) -> float | None:
 def _image_size(path: Path) -> tuple[int, int]:
     """(width, height) as the features see it: after the EXIF orientation is applied."""
     try:
-        with Image.open(path) as image:
+        with quiet_pillow(), Image.open(path) as image:
             width, height = image.size
             orientation = image.getexif().get(0x0112, 1)
-    except (OSError, ValueError, SyntaxError) as exc:
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise ImpError(f"cannot read {path}: {exc}") from None
     return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
 
@@ -93,10 +95,8 @@ def read_intrinsics_file(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """A cameras file: `name fx fy cx cy` per line, anything after ignored (so the
     ground-truth cameras.txt of a scene reads too); '#' lines and blank lines skipped."""
     path = Path(path)
-    if not path.is_file():
-        raise ImpError(f"cameras file not found: {path}")
     out: dict[str, np.ndarray] = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(read_text(path, "cameras file").splitlines(), 1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
@@ -106,7 +106,10 @@ def read_intrinsics_file(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
             fx, fy, cx, cy = (float(v) for v in fields[1:5])
         except ValueError:
             raise ImpError(f"{path} line {number}: not a number") from None
-        out[fields[0]] = intrinsics_from_array(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]))
+        try:
+            out[fields[0]] = intrinsics_from_array(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]))
+        except ImpError as exc:
+            raise ImpError(f"{path} line {number}: {exc}") from None
     return out
 
 
