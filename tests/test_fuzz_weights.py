@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import warnings
 
 import torch
 from hypothesis import example, given
@@ -68,8 +69,11 @@ def test_planted_pickles_never_run(tmp_path_factory, reader, protocol, zipped):
         torch.save(blob, path, pickle_protocol=max(protocol, 2))
     else:
         path.write_bytes(pickle.dumps(blob, protocol=protocol))
-    _, error = result_or_imp_error(lambda: READERS[reader](path))
+    with warnings.catch_warnings(record=True) as shown:
+        warnings.simplefilter("always")
+        _, error = result_or_imp_error(lambda: READERS[reader](path))
     assert error is not None and not marker.exists()
+    assert not [w for w in shown if "pickle protocol" in str(w.message)]  # the one line, nothing before it
 
 
 @budget(ci=30, long=1_000)

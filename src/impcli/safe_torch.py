@@ -8,6 +8,7 @@ saying what is wrong with the file.
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any
 
 import torch
@@ -25,10 +26,18 @@ def describe_load_failure(exc: BaseException) -> str:
     return "unpickling failed (not a torch file, or a corrupt one)"
 
 
+def torch_load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Any:
+    """torch.load(path, weights_only=True), without torch's warning about pickle protocols other
+    than its own: two lines on stderr before the data or the one-line error the user needs."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+        return torch.load(path, map_location=device, weights_only=True)
+
+
 def load_tensors(path: str | os.PathLike, what: str, device: torch.device | str = "cpu") -> Any:
     """torch.load(path, weights_only=True); ImpError "cannot read <what> PATH: not a <what> file: ..."."""
     try:
-        return torch.load(path, map_location=device, weights_only=True)
+        return torch_load(path, device)
     except FileNotFoundError:
         raise ImpError(f"{what} not found: {path}") from None
     except IsADirectoryError:

@@ -42,10 +42,10 @@ def _matcher_weights(features: str) -> str:
         path = find_matcher_weights(features)
     except ImpError:
         return "not found"
-    import torch
+    from ..safe_torch import torch_load
 
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        blob = torch_load(path)
         trained_for = blob["config"]["features"]
     except Exception:  # noqa: BLE001 - any unreadable file is reported the same way
         return f"{path} (unreadable)"

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import ImpError
+from ..safe_torch import torch_load
 from ..io.images import LoadedImage
 from ..weights import resolve_weights
 from .base import Features, check_max_keypoints, rank_keypoints
@@ -349,7 +350,7 @@ def config_from_state_dict(state: Mapping) -> ALIKEDConfig:
 def load_aliked_net(path: str | os.PathLike[str]) -> ALIKEDNet:
     """An ALIKEDNet with the weights in `path` (any published model); ImpError if unusable."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch_load(path)
     except Exception as exc:  # noqa: BLE001 - torch.load raises many types for a bad file
         first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise ImpError(f"cannot read ALIKED weights {path}: {first_line}") from None
